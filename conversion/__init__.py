@@ -1,0 +1,1 @@
+"""Raw egocentric recordings (RGBD + HaMeR + CoTracker + SLAM) to LeRobotDataset (paper section III-A)."""
