@@ -9,7 +9,7 @@ from typing import Any
 
 from lerobot_egoavflow.geometry.pose_vector import CAMERA_POSE_DIM, GRIPPER_POSE_DIM
 
-STATE = "observation.state"  # p_t (10): gripper-equivalent position, 6D rotation, gripper closed (1) / open (0)
+STATE = "observation.state"  # p_t (10): gripper-equivalent position, 6D rotation, closed (1) / open (0)
 FLOW = "observation.flow"  # F_t (N, 4): query points x, y, z and the tracking indicator (1 = observed)
 CAMERA_POSE = "observation.camera_pose"  # v_t (9): position and 6D rotation of T_marker_cam
 IMAGE = "observation.images.ego"  # egocentric colour video (H, W, 3)
@@ -36,7 +36,8 @@ def dataset_features(
         ACTION: {
             "dtype": "float32",
             "shape": (ACTION_DIM,),
-            "names": [f"gripper.{n}" for n in [*_POSE_NAMES, "gripper"]] + [f"camera.{n}" for n in _POSE_NAMES],
+            "names": [f"gripper.{n}" for n in [*_POSE_NAMES, "gripper"]]
+            + [f"camera.{n}" for n in _POSE_NAMES],
         },
     }
     if video:

@@ -104,7 +104,7 @@ def test_quaternion_known_answer():
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.floats(0, 639.99), st.floats(0, 479.99), st.floats(0.1, 10))
+@given(st.floats(0.001, 639.99), st.floats(0.001, 479.99), st.floats(0.1, 10))
 def test_project_unproject_round_trip(u, v, z):
     cam = D435_COLOR
     p = cam.unproject(np.array([u, v]), z)

@@ -64,7 +64,12 @@ class PinholeCamera:
         uv = np.asarray(uv, dtype=np.float64)
         u, v = uv[..., 0], uv[..., 1]
         with np.errstate(invalid="ignore"):
-            return (u >= margin_px) & (u < self.width - margin_px) & (v >= margin_px) & (v < self.height - margin_px)
+            return (
+                (u >= margin_px)
+                & (u < self.width - margin_px)
+                & (v >= margin_px)
+                & (v < self.height - margin_px)
+            )
 
     def sees(self, p_cam: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
         """Field-of-view test for camera-frame points: in front of the camera and inside the image."""

@@ -28,7 +28,9 @@ def camera_pose9_to_transform(v9: np.ndarray) -> np.ndarray:
     return make_transform(rot6d_to_matrix(v9[..., 3:9]), v9[..., :3])
 
 
-def gripper_pose10_from_transform(T_marker_gripper: np.ndarray, gripper_closed: np.ndarray | float) -> np.ndarray:
+def gripper_pose10_from_transform(
+    T_marker_gripper: np.ndarray, gripper_closed: np.ndarray | float
+) -> np.ndarray:
     """``(..., 4, 4)`` and a gripper command ``(...)`` to ``(..., 10)``."""
     v9 = camera_pose9_from_transform(T_marker_gripper)
     g = np.broadcast_to(np.asarray(gripper_closed, dtype=np.float64), v9.shape[:-1])[..., None]

@@ -17,8 +17,10 @@ ArrayLike = np.ndarray | torch.Tensor
 def matrix_to_rot6d(R: ArrayLike) -> ArrayLike:
     """``(..., 3, 3)`` rotation matrices to ``(..., 6)``: column 0 then column 1."""
     cols = R[..., :, :2]
-    return torch.cat([cols[..., 0], cols[..., 1]], dim=-1) if isinstance(R, torch.Tensor) else np.concatenate(
-        [cols[..., 0], cols[..., 1]], axis=-1
+    return (
+        torch.cat([cols[..., 0], cols[..., 1]], dim=-1)
+        if isinstance(R, torch.Tensor)
+        else np.concatenate([cols[..., 0], cols[..., 1]], axis=-1)
     )
 
 
