@@ -46,13 +46,13 @@
   </link>
   <link name="link02">
     <inertial>
-      <origin xyz="-0.1696807554 0 0" rpy="0 0 0"/>
+      <origin xyz="-0.1776694915 0 0" rpy="0 0 0"/>
       <mass value="1.53"/>
-      <inertia ixx="1.0670e-03" ixy="0.0000e+00" ixz="0.0000e+00" iyy="3.2096e-02" iyz="0.0000e+00" izz="3.2532e-02"/>
+      <inertia ixx="1.0220e-03" ixy="0.0000e+00" ixz="0.0000e+00" iyy="3.1365e-02" iyz="0.0000e+00" izz="3.1797e-02"/>
     </inertial>
     <visual>
       <origin xyz="0 0 0" rpy="1.570796327 0 0"/>
-      <geometry><cylinder radius="0.0325" length="0.1"/></geometry>
+      <geometry><cylinder radius="0.03" length="0.1"/></geometry>
       <material name="silver"/>
     </visual>
     <visual>
@@ -67,7 +67,7 @@
     </visual>
     <collision>
       <origin xyz="0 0 0" rpy="1.570796327 0 0"/>
-      <geometry><cylinder radius="0.0325" length="0.1"/></geometry>
+      <geometry><cylinder radius="0.03" length="0.1"/></geometry>
     </collision>
     <collision>
       <origin xyz="-0.175 0 0" rpy="0 1.570796327 0"/>
@@ -132,27 +132,27 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0"/>
       <mass value="0.39"/>
-      <inertia ixx="2.6223e-04" ixy="0.0000e+00" ixz="0.0000e+00" iyy="2.6223e-04" iyz="0.0000e+00" izz="2.0597e-04"/>
+      <inertia ixx="2.1998e-04" ixy="0.0000e+00" ixz="0.0000e+00" iyy="2.1998e-04" iyz="0.0000e+00" izz="2.0597e-04"/>
     </inertial>
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.0325" length="0.07"/></geometry>
+      <geometry><cylinder radius="0.0325" length="0.06"/></geometry>
       <material name="silver"/>
     </visual>
     <collision>
       <origin xyz="0 0 0" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.0325" length="0.07"/></geometry>
+      <geometry><cylinder radius="0.0325" length="0.06"/></geometry>
     </collision>
   </link>
   <link name="link06">
     <inertial>
-      <origin xyz="0.03382692296 0 0.004003571969" rpy="0 0 0"/>
+      <origin xyz="0.03778997529 0 0.005801068706" rpy="0 0 0"/>
       <mass value="0.34"/>
-      <inertia ixx="1.9743e-04" ixy="0.0000e+00" ixz="-8.4432e-05" iyy="4.0603e-04" iyz="0.0000e+00" izz="3.7025e-04"/>
+      <inertia ixx="1.5031e-04" ixy="0.0000e+00" ixz="-1.1452e-04" iyy="4.6963e-04" iyz="0.0000e+00" izz="4.2134e-04"/>
     </inertial>
     <visual>
       <origin xyz="0.025 0 0" rpy="0 1.570796327 0"/>
-      <geometry><cylinder radius="0.0325" length="0.05"/></geometry>
+      <geometry><cylinder radius="0.026" length="0.05"/></geometry>
       <material name="silver"/>
     </visual>
     <visual>
@@ -167,7 +167,7 @@
     </visual>
     <collision>
       <origin xyz="0.025 0 0" rpy="0 1.570796327 0"/>
-      <geometry><cylinder radius="0.0325" length="0.05"/></geometry>
+      <geometry><cylinder radius="0.026" length="0.05"/></geometry>
     </collision>
     <collision>
       <origin xyz="0.054 0 0.0175" rpy="0 0 0"/>

@@ -1,0 +1,179 @@
+"""Robot descriptions shared by the simulation, the sampler and the hardware drivers.
+
+One frozen ``RobotConfig`` per arm: which URDF, which links matter (base, tool, camera), the
+actuated joints with their limits, the control rate and where the arm stands in the marker frame.
+Joint numbers repeat the URDF's on purpose: drivers and samplers read them without parsing XML, and
+``RobotKinematics`` checks that both agree.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from lerobot_egoavflow.configs import config_path
+from lerobot_egoavflow.geometry import make_transform
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    # Registry key and the `robot_type` written into datasets, e.g. "wx250s".
+    name: str
+    # URDF file name under `configs/robots/` (located with `lerobot_egoavflow.configs.config_path`).
+    urdf: str
+    # Root link of the URDF; every pose this package returns for the arm is in this frame.
+    base_link: str
+    # Link whose pose IK targets: the WidowX tool point, the Z1's camera optical frame.
+    tool_link: str
+    # Actuated arm joints, in the order of every `q` array (the URDF's chain order).
+    joint_names: tuple[str, ...]
+    # Lower and upper joint limits, radians, same order as `joint_names`.
+    joint_lower: tuple[float, ...]
+    joint_upper: tuple[float, ...]
+    # Joint speed limits, rad/s (URDF `velocity`); the sampler and drivers bound steps with them.
+    velocity_limits: tuple[float, ...]
+    # Rest configuration the arm starts from and IK falls back to when it has no warm start, radians.
+    home_qpos: tuple[float, ...]
+    # Policy / control rate, Hz (the paper's 4 Hz: one predicted step every 0.25 s).
+    control_hz: float = 4.0
+    # Prismatic finger joints (WidowX: two jaws, each its distance from the centre line); empty if none.
+    gripper_joint_names: tuple[str, ...] = ()
+    # Per-jaw finger position (closed, open), metres; None for an arm without a gripper.
+    gripper_range: tuple[float, float] | None = None
+    # Camera optical frame link (x right, y down, z forward) for a camera arm; None otherwise.
+    camera_link: str | None = None
+    # Default placement of the base in the marker frame: translation (m) and URDF-style
+    # roll-pitch-yaw (rad, fixed axes x-y-z). Calibration replaces it on real hardware.
+    base_xyz_in_marker: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    base_rpy_in_marker: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # Interface the real arm speaks, for the hardware drivers: "dynamixel" (LeRobot's Dynamixel motor
+    # bus, Interbotix servos) or "unitree_z1_sdk" (Unitree's `unitree_arm_interface` over UDP).
+    driver: str = ""
+    # Vendor's nominal reach (m) and payload (kg): sanity bounds for samplers and task design.
+    reach_m: float = 0.0
+    payload_kg: float = 0.0
+    # Where the numbers come from.
+    notes: str = field(default="", compare=False)
+
+    def __post_init__(self) -> None:
+        dof = len(self.joint_names)
+        for name in ("joint_lower", "joint_upper", "velocity_limits", "home_qpos"):
+            if len(getattr(self, name)) != dof:
+                raise ValueError(
+                    f"RobotConfig {self.name!r}: field {name} has {len(getattr(self, name))} values, "
+                    f"joint_names has {dof}"
+                )
+        lower, upper, home = self.lower, self.upper, np.asarray(self.home_qpos)
+        if np.any(lower >= upper):
+            raise ValueError(f"RobotConfig {self.name!r}: joint_lower must be below joint_upper")
+        if np.any(home < lower) or np.any(home > upper):
+            raise ValueError(f"RobotConfig {self.name!r}: home_qpos {self.home_qpos} is outside the limits")
+        if np.any(np.asarray(self.velocity_limits) <= 0):
+            raise ValueError(f"RobotConfig {self.name!r}: velocity_limits must be positive")
+        if self.gripper_range is not None and not self.gripper_range[0] < self.gripper_range[1]:
+            raise ValueError(
+                f"RobotConfig {self.name!r}: gripper_range must be (closed, open) with closed < open"
+            )
+        if self.control_hz <= 0:
+            raise ValueError(f"RobotConfig {self.name!r}: control_hz must be positive")
+
+    @property
+    def dof(self) -> int:
+        """Number of actuated arm joints (fingers excluded)."""
+        return len(self.joint_names)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.asarray(self.joint_lower, dtype=np.float64)
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.asarray(self.joint_upper, dtype=np.float64)
+
+    @property
+    def home(self) -> np.ndarray:
+        return np.asarray(self.home_qpos, dtype=np.float64)
+
+    @property
+    def urdf_path(self):
+        """Absolute path of the shipped URDF."""
+        return config_path(f"robots/{self.urdf}")
+
+    @property
+    def T_marker_base(self) -> np.ndarray:
+        """Default pose of the base in the marker frame, 4x4."""
+        R = Rotation.from_euler("xyz", self.base_rpy_in_marker).as_matrix()
+        return make_transform(R, np.asarray(self.base_xyz_in_marker))
+
+    def max_joint_step(self) -> np.ndarray:
+        """Largest joint change (rad) the velocity limits allow within one control period."""
+        return np.asarray(self.velocity_limits) / self.control_hz
+
+    def finger_position(self, gripper_command: np.ndarray | float) -> np.ndarray:
+        """Map the pose vector's gripper command (1 closed, 0 open) to the per-jaw finger position (m)."""
+        if self.gripper_range is None:
+            raise ValueError(f"robot {self.name!r} has no gripper")
+        closed, opened = self.gripper_range
+        cmd = np.clip(np.asarray(gripper_command, dtype=np.float64), 0.0, 1.0)
+        return opened - cmd * (opened - closed)
+
+
+_PI_EPS = math.pi - 1e-5
+
+# WidowX 250 6DOF (Interbotix wx250s), the manipulation arm. Base on the near side of the board,
+# facing the board (base +x along marker +y); base z is up, i.e. along marker -z (the board's z
+# points into the table, see docs/frames.md).
+WIDOWX_250S = RobotConfig(
+    name="wx250s",
+    urdf="wx250s.urdf",
+    base_link="base_link",
+    tool_link="ee_gripper_link",
+    joint_names=("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate"),
+    joint_lower=(-_PI_EPS, -1.88496, -2.14675, -_PI_EPS, -1.74533, -_PI_EPS),
+    joint_upper=(_PI_EPS, 1.98968, 1.60570, _PI_EPS, 2.14675, _PI_EPS),
+    velocity_limits=(math.pi,) * 6,
+    # Gripper ahead of the base, ~0.3 m out and ~0.2 m up, fingers tilted down towards the table.
+    home_qpos=(0.0, -0.6, 0.6, 0.0, 0.8, 0.0),
+    gripper_joint_names=("left_finger", "right_finger"),
+    gripper_range=(0.015, 0.037),
+    base_xyz_in_marker=(0.078, -0.20, 0.0),
+    base_rpy_in_marker=(math.pi, 0.0, math.pi / 2),
+    driver="dynamixel",
+    reach_m=0.65,
+    payload_kg=0.25,
+    notes="Interbotix WidowX 250 6DOF; joint table from the vendor's public description.",
+)
+
+# Unitree Z1 carrying a RealSense D435 on a flange bracket, the camera arm. Opposite the WidowX,
+# facing it across the board (base +x along marker -y), base z up (marker -z).
+Z1_D435 = RobotConfig(
+    name="z1_d435",
+    urdf="z1_d435.urdf",
+    base_link="link00",
+    tool_link="camera_color_optical_frame",
+    joint_names=("joint1", "joint2", "joint3", "joint4", "joint5", "joint6"),
+    joint_lower=(-2.61799, 0.0, -2.87979, -1.51844, -1.3439, -2.79253),
+    joint_upper=(2.61799, 2.96706, 0.0, 1.51844, 1.3439, 2.79253),
+    velocity_limits=(3.14,) * 6,
+    home_qpos=(0.0, 0.785, -0.261, -0.523, 0.0, 0.0),
+    camera_link="camera_color_optical_frame",
+    base_xyz_in_marker=(0.078, 0.62, 0.0),
+    base_rpy_in_marker=(math.pi, 0.0, -math.pi / 2),
+    driver="unitree_z1_sdk",
+    reach_m=0.74,
+    payload_kg=3.0,
+    notes="Unitree Z1 with a RealSense D435 at link06 + (0.15, 0, 0.05); optical frame 0.025 m ahead.",
+)
+
+ROBOT_CONFIGS: dict[str, RobotConfig] = {cfg.name: cfg for cfg in (WIDOWX_250S, Z1_D435)}
+
+
+def get_robot_config(name: str) -> RobotConfig:
+    """The shipped config of robot ``name`` ("wx250s" or "z1_d435")."""
+    try:
+        return ROBOT_CONFIGS[name]
+    except KeyError:
+        raise KeyError(f"unknown robot {name!r}; known robots: {sorted(ROBOT_CONFIGS)}") from None
