@@ -40,7 +40,7 @@ def test_register_third_party_plugins_imports_and_registers(tmp_path):
 def test_no_generic_top_level_modules_installed(tmp_path):
     code = (
         "import importlib.util, json\n"
-        "names = ['conversion', 'policies', 'configs', 'tests', 'benchmarks']\n"
+        "names = ['conversion', 'policies', 'configs', 'benchmarks']  # (draccus itself installs a 'tests' package)\n"
         "print(json.dumps({n: importlib.util.find_spec(n) is not None for n in names}))\n"
     )
     found = json.loads(_run_isolated(code, tmp_path))

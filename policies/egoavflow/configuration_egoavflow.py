@@ -1,0 +1,277 @@
+"""Configuration of the EgoAVFlow policy (paper section IV-A), registered in LeRobot as ``egoavflow``.
+
+Three diffusion transformers share one config: the robot policy pi_r, the future 3D flow model f and
+the view policy pi_v. Horizons are counted in dataset frames (at the paper's 4 Hz, T = 24 is 6 s).
+
+Importing this module also makes LeRobot's training dataset skip the video the policy never reads
+(see :func:`drop_unused_video_features`).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+
+from lerobot_egoavflow.features import ACTION, ACTION_DIM, CAMERA_POSE, DEPTH, FLOW, STATE
+from lerobot_egoavflow.geometry.pose_vector import CAMERA_POSE_DIM, GRIPPER_POSE_DIM
+
+logger = logging.getLogger(__name__)
+
+# Transformer width, depth and heads per preset: "default" is the public EgoAVFlow code's size,
+# "small" trains in minutes on a laptop CPU.
+MODEL_PRESETS: dict[str, tuple[int, int, int]] = {"default": (512, 12, 16), "small": (64, 4, 4)}
+# Condition token groups of the largest model (f: flow, proprioception, viewpoint, future actions);
+# every group must be cross-attended by at least one layer.
+MAX_CONDITION_GROUPS = 4
+
+
+@PreTrainedConfig.register_subclass("egoavflow")
+@dataclass
+class EgoAVFlowConfig(PreTrainedConfig):
+    """EgoAVFlow: pi_r, f and pi_v trained together; pi_v sampled with SVDD at inference.
+
+    Inputs ``observation.state`` (10), ``observation.flow`` (N, 4), ``observation.camera_pose`` (9);
+    output ``action`` (19) = next gripper pose then next camera pose (``lerobot_egoavflow.features``).
+    """
+
+    # Horizons (paper IV-A).
+    n_obs_steps: int = 3  # h: frames of flow, proprioception and viewpoint history (t-h+1 .. t)
+    horizon: int = 24  # T: steps predicted by each of the three models
+    n_action_steps: int = 12  # H: steps executed from each plan before replanning (paper 12, public code 8)
+    drop_n_last_frames: int | None = None  # last frames of each episode never sampled; None: horizon - H
+    relative_actions: bool = False  # pi_r / pi_v predict offsets from the current gripper / camera pose
+
+    # Normalisation.
+    normalization_mapping: dict[str, NormalizationMode] = field(  # mean-std for state, flow, pose, action
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+    min_std: float = 1e-2  # floor of every normalisation std, so a near-constant channel cannot blow up
+
+    # Transformer backbone (RDT-style), one per model.
+    preset: str = "default"  # model size preset: "default" (512 / 12 / 16) or "small" (64 / 4 / 4)
+    hidden_dim: int | None = None  # transformer width; None takes it from the preset
+    num_layers: int | None = None  # transformer blocks; None takes it from the preset (>= 4)
+    num_heads: int | None = None  # attention heads; None takes it from the preset
+    mlp_ratio: float = 4.0  # feed-forward width / hidden_dim
+    dropout: float = 0.0  # dropout in attention and feed-forward layers
+
+    # Diffusion (diffusers DDPMScheduler for training, DDIMScheduler for sampling).
+    num_train_timesteps: int = 100  # DDPM steps
+    beta_schedule: str = "squaredcos_cap_v2"  # DDPM beta schedule
+    beta_start: float = 1e-4  # first beta (linear schedules only)
+    beta_end: float = 0.02  # last beta (linear schedules only)
+    prediction_type: str = "epsilon"  # what the networks predict: "epsilon" or "sample"
+    clip_sample: bool = False  # clip x0 while sampling (off: mean-std data is not bounded to [-1, 1])
+    clip_sample_range: float = 1.0  # clipping range when clip_sample is on
+    num_inference_steps: int = 10  # K, DDIM steps per sample
+    ddim_eta: float = 0.0  # DDIM eta of pi_r, f and prior-mode pi_v (0: deterministic given the noise)
+    do_mask_loss_for_padding: bool = False  # leave copy-padded steps past an episode's end out of the loss
+
+    # View sampling.
+    view_sampling: str = "svdd"  # "svdd": reward-guided (paper); "prior": plain DDIM (the HVI baseline)
+    num_candidates: int = 10  # M, SVDD candidates per denoising step
+    svdd_eta: float = 1.0  # DDIM eta of the SVDD candidate noise
+    svdd_alpha: float = 0.0  # SVDD temperature; 0 selects the best candidate (argmax)
+    inpaint_first_pose: bool = True  # SVDD re-imposes the current camera pose as the first step
+
+    # Visibility-aware reward (paper IV-B), metres and radians.
+    reward_lambda_close: float = 0.5  # lambda_c, weight of R_close
+    reward_lambda_margin: float = 0.1  # lambda_m, weight of R_marg
+    reward_lambda_safe: float = 1.0  # lambda_s, weight of R_safe (in [-1, 0])
+    reward_close_mode: str = "paper"  # R_close: "paper" exp(-d) or "peak" exp(-|d - peak|) (public code)
+    reward_close_peak: float = 0.3  # preferred camera-to-point distance of the "peak" mode
+    reward_margin_perturbations: int = 5  # J, perturbed viewpoints of R_marg
+    reward_sigma_pos: float = 0.02  # sigma_pos of the R_marg perturbations
+    reward_sigma_rot: float = 0.05  # sigma_rot of the R_marg perturbations
+    reward_lambda_var: float = 0.1  # lambda_var of R_marg
+    reward_margin_px: float = 3.0  # a visible point projects at least this far inside the image border
+    reward_sigma_safe: float = 0.1  # sigma_safe of R_safe
+
+    # Egocentric camera intrinsics (RealSense D435 colour, 640 x 480).
+    camera_fx: float = 587.91  # focal length x, pixels
+    camera_fy: float = 586.79  # focal length y, pixels
+    camera_cx: float = 335.57  # principal point x, pixels
+    camera_cy: float = 242.20  # principal point y, pixels
+    camera_width: int = 640  # image width, pixels
+    camera_height: int = 480  # image height, pixels
+
+    # Scene for the visibility reward.
+    robot: str = "wx250s"  # manipulation arm whose posed mesh occludes query points (RobotConfig name)
+    T_marker_robot_base: list[list[float]] | None = None  # 4x4 robot base pose; None: the RobotConfig's
+    use_robot_mesh: bool = True  # add the arm, posed by IK along the predicted actions, to the occluders
+    scene_mesh_path: str | None = None  # mesh of the static scene (marker frame); None: TSDF or none
+    tsdf_voxel_size: float = 0.01  # voxel size of the TSDF fused from depth observations, metres
+
+    # Exponential moving average of the weights, used for inference and saved with the model.
+    use_ema: bool = True  # keep and sample from an EMA copy (updated by LeRobot's `policy.update()` hook)
+    ema_power: float = 0.75  # decay warm-up 1 - (1 + step) ** -power (diffusers' EMAModel schedule)
+    ema_max_decay: float = 0.9999  # upper bound of the decay
+
+    # Training presets (public code: AdamW 1e-4, weight decay 1e-2, cosine with 500 warm-up steps).
+    optimizer_lr: float = 1e-4  # AdamW learning rate
+    optimizer_betas: tuple = (0.95, 0.999)  # AdamW betas
+    optimizer_eps: float = 1e-8  # AdamW epsilon
+    optimizer_weight_decay: float = 1e-2  # AdamW weight decay
+    optimizer_grad_clip_norm: float = 10.0  # gradient clipping norm used by lerobot-train
+    scheduler_name: str = "cosine"  # diffusers learning-rate schedule
+    scheduler_warmup_steps: int = 500  # warm-up steps of the schedule
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.preset not in MODEL_PRESETS:
+            raise ValueError(f"preset must be one of {sorted(MODEL_PRESETS)}, got {self.preset!r}")
+        hidden, layers, heads = MODEL_PRESETS[self.preset]
+        self.hidden_dim = hidden if self.hidden_dim is None else self.hidden_dim
+        self.num_layers = layers if self.num_layers is None else self.num_layers
+        self.num_heads = heads if self.num_heads is None else self.num_heads
+        if self.drop_n_last_frames is None:
+            self.drop_n_last_frames = self.horizon - self.n_action_steps
+        self._check_values()
+
+    def _check_values(self) -> None:
+        errors = []
+        if self.hidden_dim % self.num_heads:
+            errors.append(f"hidden_dim ({self.hidden_dim}) must be divisible by num_heads ({self.num_heads})")
+        if self.num_layers < MAX_CONDITION_GROUPS:
+            errors.append(
+                f"num_layers must be >= {MAX_CONDITION_GROUPS} (one layer per condition group of f), "
+                f"got {self.num_layers}"
+            )
+        if self.n_obs_steps < 1 or self.horizon < 1:
+            errors.append("n_obs_steps and horizon must be positive")
+        if not 1 <= self.n_action_steps <= self.horizon:
+            errors.append(f"n_action_steps must be in [1, horizon={self.horizon}], got {self.n_action_steps}")
+        if self.prediction_type not in ("epsilon", "sample"):
+            errors.append(f"prediction_type must be 'epsilon' or 'sample', got {self.prediction_type!r}")
+        if self.view_sampling not in ("svdd", "prior"):
+            errors.append(f"view_sampling must be 'svdd' or 'prior', got {self.view_sampling!r}")
+        if self.reward_close_mode not in ("paper", "peak"):
+            errors.append(f"reward_close_mode must be 'paper' or 'peak', got {self.reward_close_mode!r}")
+        if self.num_candidates < 1 or self.num_inference_steps < 1:
+            errors.append("num_candidates and num_inference_steps must be positive")
+        if self.T_marker_robot_base is not None and (
+            len(self.T_marker_robot_base) != 4 or any(len(row) != 4 for row in self.T_marker_robot_base)
+        ):
+            errors.append("T_marker_robot_base must be a 4x4 matrix (list of 4 rows of 4)")
+        if errors:
+            raise ValueError("EgoAVFlowConfig: " + "; ".join(errors))
+
+    @property
+    def n_points(self) -> int:
+        """N, the number of query points, read from the dataset's ``observation.flow`` shape."""
+        return int(self.input_features[FLOW].shape[0])
+
+    def validate_features(self) -> None:
+        """Require the EgoAVFlow features with their shapes, and keep only the inputs the policy reads."""
+        inputs = self.input_features or {}
+        outputs = self.output_features or {}
+        expected = {
+            STATE: (inputs, (GRIPPER_POSE_DIM,)),
+            FLOW: (inputs, ("N", 4)),
+            CAMERA_POSE: (inputs, (CAMERA_POSE_DIM,)),
+            ACTION: (outputs, (ACTION_DIM,)),
+        }
+        problems = []
+        for key, (features, shape) in expected.items():
+            if key not in features:
+                problems.append(f"'{key}' is missing (expected shape {shape})")
+                continue
+            got = tuple(features[key].shape)
+            ok = len(got) == 2 and got[0] >= 1 and got[1] == 4 if key == FLOW else got == shape
+            if not ok:
+                problems.append(f"'{key}' has shape {got}, expected {shape}")
+        if problems:
+            raise ValueError(
+                "EgoAVFlow policy: the dataset does not provide the features it needs: "
+                + "; ".join(problems)
+                + ". EgoAVFlow datasets are written by the converter "
+                "(lerobot_egoavflow.features.dataset_features lists the contract)."
+            )
+        # Images are not policy inputs (a depth video is read at inference, for the scene TSDF).
+        self.input_features = {k: ft for k, ft in inputs.items() if k in (STATE, FLOW, CAMERA_POSE, DEPTH)}
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        # History t-h+1..t for the condition tokens, then t+1..t+T: the future flow is f's target.
+        return list(range(1 - self.n_obs_steps, 1 + self.horizon))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        # action_t = [p_{t+1}, v_{t+1}], so actions t..t+T-1 are the targets a_{t+1:t+T}, v_{t+1:t+T}.
+        return list(range(self.horizon))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
+        return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+
+
+def drop_unused_video_features(dataset: Any) -> list[str]:
+    """Make a training ``LeRobotDataset`` stop decoding its videos; returns the keys dropped.
+
+    LeRobot 0.6.1 decodes every video key of a dataset's metadata on every ``__getitem__`` (the
+    current frame, or one frame per entry of ``observation_delta_indices``, which LeRobot applies to
+    all ``observation.*`` keys: 27 frames per sample here). EgoAVFlow trains on flow, poses and
+    actions only, so the video features are removed from this dataset instance's metadata and delta
+    windows. Nothing on disk changes. A dataset type without these attributes is left untouched.
+    """
+    meta = getattr(dataset, "meta", None)
+    reader = getattr(dataset, "reader", None)
+    if meta is None or not hasattr(meta, "info") or not hasattr(reader, "delta_indices"):
+        logger.warning(
+            "EgoAVFlow: %s is not a LeRobotDataset; its videos are decoded", type(dataset).__name__
+        )
+        return []
+    video_keys = [key for key, ft in meta.info.features.items() if ft.get("dtype") == "video"]
+    if not video_keys:
+        return []
+    meta.info.features = {key: ft for key, ft in meta.info.features.items() if key not in video_keys}
+    for windows in (getattr(dataset, "delta_timestamps", None), reader.delta_indices):
+        for key in video_keys:
+            if windows is not None:
+                windows.pop(key, None)
+    logger.info("EgoAVFlow: training without decoding the video features %s", video_keys)
+    return video_keys
+
+
+def _install_video_free_training_datasets() -> None:
+    """Wrap ``lerobot.datasets.factory.make_dataset`` so ``lerobot-train --policy.type=egoavflow`` reads
+    no video (LeRobot has no option to leave video features out). Other policies are unaffected."""
+    import lerobot.datasets.factory as factory
+
+    if getattr(factory.make_dataset, "_egoavflow_video_free", False):
+        return
+    make_dataset = factory.make_dataset
+
+    @functools.wraps(make_dataset)
+    def make_dataset_without_unused_video(cfg):
+        dataset = make_dataset(cfg)
+        if isinstance(getattr(cfg, "trainable_config", None), EgoAVFlowConfig):
+            drop_unused_video_features(dataset)
+        return dataset
+
+    make_dataset_without_unused_video._egoavflow_video_free = True
+    factory.make_dataset = make_dataset_without_unused_video
+
+
+_install_video_free_training_datasets()

@@ -1,0 +1,56 @@
+"""Acceptance: the small preset learns the synthetic dataset (each model's loss halves within 300 steps)."""
+
+from __future__ import annotations
+
+import torch
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+from policy_dataset import make_policy_dataset
+
+from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
+
+KEYS = (STATE, FLOW, CAMERA_POSE, ACTION)
+
+
+def test_small_preset_loss_halves_within_300_steps(tmp_path):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        root = tmp_path / "dataset"
+        make_policy_dataset(root, n_episodes=4, n_frames=40, seed=1)
+        # The small preset with its width halved (32) to keep the test short on one core.
+        cfg = EgoAVFlowConfig(preset="small", hidden_dim=32, num_heads=2, device="cpu", use_ema=False)
+        meta = LeRobotDataset("egoavflow/policy-test", root=root).meta
+        dataset = LeRobotDataset(
+            "egoavflow/policy-test", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta)
+        )
+        policy = make_policy(cfg, ds_meta=dataset.meta)
+        preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=dataset.meta.stats)
+        samples = torch.utils.data.default_collate([dataset[i] for i in range(len(dataset))])
+        bank = preprocessor({k: samples[k] for k in KEYS})
+        held = {k: bank[k][::3] for k in KEYS}
+
+        def held_out_losses() -> dict[str, float]:
+            torch.manual_seed(1234)  # the same noise and timesteps at every evaluation
+            with torch.no_grad():
+                return policy.forward(held)[1]
+
+        initial = held_out_losses()
+        # A short run: AdamW at 1e-3 without warm-up (the preset's 1e-4 / 500 warm-up suits long runs).
+        optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3, weight_decay=1e-2)
+        generator = torch.Generator().manual_seed(0)
+        for _ in range(300):
+            idx = torch.randint(0, len(dataset), (32,), generator=generator)
+            loss, _ = policy.forward({k: bank[k][idx] for k in KEYS})
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        final = held_out_losses()
+        figures = {k: f"{initial[k]:.3f} -> {final[k]:.3f} ({final[k] / initial[k]:.0%})" for k in initial}
+        print("EgoAVFlow small preset, 300 steps:", figures)
+        for key in ("loss_robot", "loss_flow", "loss_view"):
+            assert final[key] < 0.5 * initial[key], figures
+    finally:
+        torch.set_num_threads(threads)
