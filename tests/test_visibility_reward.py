@@ -1,0 +1,295 @@
+"""The visibility reward against a brute-force reference and the paper's formulas."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from lerobot_egoavflow.geometry import (
+    PinholeCamera,
+    camera_pose9_from_transform,
+    camera_pose9_to_transform,
+    make_transform,
+    rotvec_to_matrix,
+)
+from lerobot_egoavflow.raycasting import MeshOcclusion, StepwiseMeshOcclusion
+from lerobot_egoavflow.visibility_reward import (
+    RewardConfig,
+    VisibilityReward,
+    perturb_camera_poses,
+    r_close,
+    r_margin,
+    r_safe,
+    r_vis,
+)
+
+CAMERA = PinholeCamera(fx=300.0, fy=300.0, cx=159.5, cy=119.5, width=320, height=240)
+EPS = 0.01
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """T_marker_cam of an optical-frame camera at ``eye`` looking at ``target``."""
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross(z, (1.0, 0.0, 0.0))
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    return make_transform(np.stack([x, y, z], axis=-1), eye)
+
+
+# --- brute-force reference: one union mesh per step, trimesh's nearest hit, a distance comparison --------
+
+
+def reference_blocked(
+    mesh: trimesh.Trimesh | None, origins_n3: np.ndarray, targets_n3: np.ndarray
+) -> np.ndarray:
+    """Blocked = the first surface hit along c -> q lies closer than |q - c| - EPS."""
+    out = np.zeros(len(origins_n3), dtype=bool)
+    if mesh is None or len(mesh.faces) == 0:
+        return out
+    lengths = np.linalg.norm(targets_n3 - origins_n3, axis=-1)
+    live = np.flatnonzero(lengths > EPS)
+    dirs = (targets_n3[live] - origins_n3[live]) / lengths[live, None]
+    locations, index_ray, _ = mesh.ray.intersects_location(origins_n3[live], dirs, multiple_hits=False)
+    for loc, i in zip(locations, live[index_ray], strict=True):
+        out[i] = np.linalg.norm(loc - origins_n3[i]) < lengths[i] - EPS
+    return out
+
+
+def reference_in_fov(T_marker_cam: np.ndarray, q: np.ndarray, margin_px: float) -> bool:
+    p = T_marker_cam[:3, :3].T @ (q - T_marker_cam[:3, 3])
+    if p[2] <= 0:
+        return False
+    u = CAMERA.fx * p[0] / p[2] + CAMERA.cx
+    v = CAMERA.fy * p[1] / p[2] + CAMERA.cy
+    return margin_px <= u < CAMERA.width - margin_px and margin_px <= v < CAMERA.height - margin_px
+
+
+def thin_wall(rng, centre, normal, thickness):
+    size = rng.uniform(0.04, 0.15, size=2)
+    wall = trimesh.creation.box([size[0], size[1], thickness])
+    z = normal / np.linalg.norm(normal)
+    x = np.cross(z, rng.normal(size=3))
+    x /= np.linalg.norm(x)
+    wall.apply_transform(make_transform(np.stack([x, np.cross(z, x), z], axis=-1), centre))
+    return wall
+
+
+def random_scene(rng, T=3, N=5):
+    """A small scene: a thin wall across the view, a box, a moving robot box, camera trajectories."""
+    target = rng.uniform(-0.1, 0.1, size=3)
+    eye = target + rng.normal(size=3) * 0.2 + np.array([0.0, 0.0, 0.8])
+    view = target - eye
+    thickness = rng.choice([0.001, 0.003, 0.02])
+    wall = thin_wall(rng, eye + rng.uniform(0.4, 0.8) * view, view + rng.normal(size=3) * 0.3, thickness)
+    box = trimesh.creation.box(rng.uniform(0.03, 0.12, size=3))
+    box.apply_transform(
+        make_transform(rotvec_to_matrix(rng.normal(size=3)), target + rng.normal(size=3) * 0.08)
+    )
+    scene = trimesh.util.concatenate([wall, box])
+
+    q = target + rng.normal(size=(T, N, 3)) * 0.08
+    wall_normal = wall.face_normals[np.argmax(wall.face_normals @ -view)]
+    behind = wall.centroid - wall_normal * (thickness / 2 + rng.uniform(0.0, 0.03, size=T))
+    q[:, 0] = behind  # on the far side of the wall (some closer than EPS to its back face)
+    tri = box.triangles[rng.integers(len(box.faces), size=T)]
+    bary = rng.dirichlet(np.ones(3), size=T)
+    q[:, 1] = np.einsum("tk,tkj->tj", bary, tri)  # exactly on the box surface
+    q[:, 2] = eye - view * rng.uniform(0.05, 0.3, size=(T, 1))  # behind the camera (nominal pose)
+
+    robot = trimesh.creation.box(rng.uniform(0.02, 0.1, size=3))
+    robot_tv3 = np.stack(
+        [
+            trimesh.transform_points(
+                robot.vertices,
+                make_transform(
+                    rotvec_to_matrix(rng.normal(size=3)),
+                    eye + rng.uniform(0.2, 0.9) * view + rng.normal(size=3) * 0.06,
+                ),
+            )
+            for _ in range(T)
+        ]
+    )
+    M = 2
+    eyes = eye + rng.normal(size=(M, T, 3)) * 0.05
+    T_cam = np.stack([np.stack([look_at(eyes[m, t], target) for t in range(T)]) for m in range(M)])
+    return scene, robot_tv3, robot.faces, q, T_cam
+
+
+def test_r_vis_matches_brute_force_on_1000_random_scenes():
+    rng = np.random.default_rng(1234)
+    config = RewardConfig(n_perturb=2, sigma_pos=0.05, sigma_rot=0.2, margin_px=3.0, surface_eps=EPS)
+    counts = {
+        "fov_out": 0,
+        "scene_blocked": 0,
+        "robot_blocked": 0,
+        "visible": 0,
+        "behind_wall": 0,
+        "segments": 0,
+    }
+    for _ in range(1000):
+        scene, robot_tv3, robot_f3, q, T_cam = random_scene(rng)
+        T, N = q.shape[:2]
+        reward = VisibilityReward(CAMERA, config)
+        reward.prepare(q, np.zeros((T, 10)), robot_tv3, robot_f3, scene)
+        T_all = perturb_camera_poses(T_cam, reward._dpos, reward._dR)  # (M, 1 + J, T, 4, 4)
+        got = reward.visibility(T_all)
+
+        expected = np.zeros_like(got)
+        expected_scene_only, expected_robot_only = np.zeros_like(got), np.zeros_like(got)
+        for t in range(T):
+            robot_t = trimesh.Trimesh(robot_tv3[t], robot_f3, process=False)
+            union = trimesh.util.concatenate([scene, robot_t])
+            poses = T_all[:, :, t].reshape(-1, 4, 4)
+            c = np.repeat(poses[:, :3, 3], N, axis=0)
+            targets = np.tile(q[t], (len(poses), 1))
+            blocked_union = reference_blocked(union, c, targets)
+            blocked_scene = reference_blocked(scene, c, targets)
+            blocked_robot = reference_blocked(robot_t, c, targets)
+            fov = np.array([reference_in_fov(P, qi, config.margin_px) for P in poses for qi in q[t]])
+            expected[:, :, t] = (fov & ~blocked_union).reshape(got.shape[0], got.shape[1], N)
+            expected_scene_only[:, :, t] = (fov & ~blocked_scene).reshape(got.shape[0], got.shape[1], N)
+            expected_robot_only[:, :, t] = (fov & ~blocked_robot).reshape(got.shape[0], got.shape[1], N)
+
+            # The two engines also agree segment by segment, in view or not.
+            np.testing.assert_array_equal(reward._scene.segments_blocked(c, targets, EPS), blocked_scene)
+            np.testing.assert_array_equal(
+                reward._robot.segments_blocked(c, targets, np.full(len(c), t), EPS), blocked_robot
+            )
+            counts["fov_out"] += int((~fov).sum())
+            counts["scene_blocked"] += int((fov & blocked_scene).sum())
+            counts["robot_blocked"] += int((fov & blocked_robot & ~blocked_scene).sum())
+            counts["visible"] += int((fov & ~blocked_union).sum())
+            counts["behind_wall"] += int(blocked_scene.reshape(-1, N)[:, 0].sum())
+            counts["segments"] += len(c)
+        np.testing.assert_array_equal(got, expected)
+        # Either occluder alone.
+        reward.prepare(q, np.zeros((T, 10)), scene_mesh=scene)
+        np.testing.assert_array_equal(reward.visibility(T_all), expected_scene_only)
+        reward.prepare(q, np.zeros((T, 10)), robot_tv3, robot_f3)
+        np.testing.assert_array_equal(reward.visibility(T_all), expected_robot_only)
+    # Every case occurs often enough for the agreement to mean something.
+    for key in ("fov_out", "scene_blocked", "robot_blocked", "visible", "behind_wall"):
+        assert counts[key] > 0.02 * counts["segments"], counts
+
+
+def test_surface_eps_semantics_on_thin_walls():
+    """A point touching the far face of a wall thinner than eps is visible; farther behind it is not."""
+    for thickness, gap, expected in [(0.004, 0.0, False), (0.004, 0.02, True), (0.02, 0.0, True)]:
+        wall = trimesh.creation.box([1.0, 1.0, thickness])  # faces at z = +-thickness / 2
+        occ = MeshOcclusion(wall.vertices, wall.faces)
+        q = np.array([[0.1, 0.2, -thickness / 2 - gap]])
+        blocked = occ.segments_blocked(np.array([[0.0, 0.0, 1.0]]), q, surface_eps=0.01)
+        assert blocked[0] == expected, (thickness, gap)
+    # A point on the camera-facing surface is not hidden by that surface.
+    box = trimesh.creation.box([0.2, 0.2, 0.2])
+    occ = MeshOcclusion(box.vertices, box.faces)
+    assert not occ.segments_blocked(np.array([[0.0, 0.0, 1.0]]), np.array([[0.03, -0.05, 0.1]]), 0.01)[0]
+    assert occ.segments_blocked(np.array([[0.0, 0.0, 1.0]]), np.array([[0.03, -0.05, -0.1]]), 0.01)[0]
+
+
+def test_stepwise_scene_isolates_steps():
+    """Step t's segments meet only the robot posed at step t, wherever the other steps are."""
+    box = trimesh.creation.box([0.1, 0.1, 0.1])
+    positions = np.array(
+        [[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0], [3.0, -2.0, 1.0], [0.0, 0.5, 0.0]]
+    )
+    occ = StepwiseMeshOcclusion(box.vertices[None] + positions[:, None], box.faces)
+    c = np.array([[0.0, 0.0, 1.0]] * 5)
+    q = np.array([[0.0, 0.0, -1.0]] * 5)
+    np.testing.assert_array_equal(
+        occ.segments_blocked(c, q, np.arange(5), 0.01), [True, False, True, False, False]
+    )
+    # Segments that start inside another step's box and end inside this step's box.
+    c2 = np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    q2 = np.array([[0.0, 0.5, 0.0], [0.5, 0.0, 0.0]])
+    np.testing.assert_array_equal(occ.segments_blocked(c2, q2, np.array([4, 1]), 0.01), [True, True])
+    np.testing.assert_array_equal(occ.segments_blocked(c2, q2, np.array([3, 3]), 0.01), [False, False])
+
+
+def test_terms_follow_the_paper_formulas():
+    cam = np.array([[[0.0, 0.0, 1.0], [0.0, 0.0, 2.0]]])  # (M=1, T=2, 3)
+    q = np.array([[[0.0, 0.0, 0.0], [0.0, 0.0, 0.5]], [[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]])
+    d = np.array([1.0, 0.5, 2.0, 1.0])
+    np.testing.assert_allclose(r_close(cam, q), [np.exp(-d).mean()])
+    np.testing.assert_allclose(r_close(cam, q, "peak", 0.3), [np.exp(-np.abs(d - 0.3)).mean()])
+    a = np.array([[0.0, 0.1, 1.0], [0.0, 0.0, 1.7]])
+    np.testing.assert_allclose(r_safe(cam, a, 0.1), [-(np.exp(-1.0) + np.exp(-3.0)) / 2])
+    r_j = np.array([[0.5, 1.0, 0.75]])
+    np.testing.assert_allclose(r_margin(r_j, 0.1), [0.5 * (1 - 0.1 * np.var([0.5, 1.0, 0.75]))])
+    np.testing.assert_allclose(r_vis(np.array([[[True, False], [True, True]]])), [0.75])
+
+
+def test_total_reward_composition_and_determinism():
+    rng = np.random.default_rng(0)
+    scene, robot_tv3, robot_f3, q, T_cam = random_scene(rng)
+    T = q.shape[0]
+    gripper = np.concatenate([q.mean(axis=1), np.zeros((T, 7))], axis=1)
+    config = RewardConfig(lambda_close=0.5, lambda_margin=0.1, lambda_safe=1.0, n_perturb=5, seed=3)
+    reward = VisibilityReward(CAMERA, config)
+    reward.prepare(q, gripper, robot_tv3, robot_f3, scene)
+    v = camera_pose9_from_transform(T_cam)
+    total, terms = reward(v)
+    np.testing.assert_allclose(
+        total, terms["vis"] + 0.5 * terms["close"] + 0.1 * terms["margin"] + 1.0 * terms["safe"]
+    )
+    np.testing.assert_allclose(terms["vis"], r_vis(reward.visibility(camera_pose9_to_transform(v))))
+    # A candidate's reward does not depend on the batch it is scored in (same seed -> same perturbations).
+    total_rev, _ = reward(v[::-1])
+    np.testing.assert_array_equal(total_rev[::-1], total)
+    total_one, _ = reward(v[1:])
+    np.testing.assert_array_equal(total_one, total[1:])
+    other = VisibilityReward(CAMERA, config)
+    other.prepare(q, gripper, robot_tv3, robot_f3, scene)
+    np.testing.assert_array_equal(other(v)[0], total)
+
+
+def test_bad_inputs_raise_clear_errors():
+    reward = VisibilityReward(CAMERA, RewardConfig())
+    with pytest.raises(RuntimeError, match="prepare"):
+        reward(np.zeros((1, 2, 9)))
+    with pytest.raises(ValueError, match=r"query_points_tn3 must be \(T, N, 3\)"):
+        reward.prepare(np.zeros((2, 3)), np.zeros((2, 10)))
+    with pytest.raises(ValueError, match="gripper_pose_t10"):
+        reward.prepare(np.zeros((2, 3, 3)), np.zeros((3, 10)))
+    with pytest.raises(ValueError, match="robot_faces_f3"):
+        reward.prepare(np.zeros((2, 3, 3)), np.zeros((2, 10)), robot_vertices_tv3=np.zeros((2, 4, 3)))
+    with pytest.raises(ValueError, match="face indices"):
+        reward.prepare(np.zeros((2, 3, 3)), np.zeros((2, 10)), np.zeros((2, 3, 3)), np.array([[0, 1, 3]]))
+    reward.prepare(np.zeros((2, 3, 3)), np.zeros((2, 10)))
+    with pytest.raises(ValueError, match=r"camera_pose_mt9 must be \(M, 2, 9\)"):
+        reward(np.zeros((1, 3, 9)))
+    with pytest.raises(ValueError, match="close_mode"):
+        RewardConfig(close_mode="far")
+
+
+def test_scene_bvh_is_reused_until_the_mesh_changes():
+    wall = trimesh.creation.box([1.0, 1.0, 0.01])
+    q = np.zeros((1, 1, 3))
+    q[0, 0, 2] = -0.2  # behind the wall
+    T_cam = look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3))[None, None]
+    reward = VisibilityReward(CAMERA, RewardConfig(n_perturb=0))
+    reward.prepare(q, np.zeros((1, 10)), scene_mesh=wall)
+    first = reward._scene
+    reward.prepare(q, np.zeros((1, 10)), scene_mesh=wall)
+    assert reward._scene is first
+    assert not reward.visibility(T_cam)[0, 0, 0]
+    wall.apply_translation([0.0, 0.0, -1.0])  # now behind the point
+    reward.prepare(q, np.zeros((1, 10)), scene_mesh=wall)
+    assert reward._scene is not first
+    assert reward.visibility(T_cam)[0, 0, 0]
+    reward.prepare(q, np.zeros((1, 10)))
+    assert reward._scene is None
+
+
+def test_threaded_queries_match_single_threaded():
+    rng = np.random.default_rng(5)
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    origins, targets = rng.normal(size=(20000, 3)), rng.normal(size=(20000, 3)) * 0.2
+    one = MeshOcclusion(sphere.vertices, sphere.faces, num_threads=1).segments_blocked(origins, targets, EPS)
+    three = MeshOcclusion(sphere.vertices, sphere.faces, num_threads=3).segments_blocked(
+        origins, targets, EPS
+    )
+    np.testing.assert_array_equal(one, three)
+    assert 0.2 < one.mean() < 0.9
