@@ -18,6 +18,8 @@ Last-valid rule (:func:`hold_last_valid`)
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from lerobot_egoavflow.geometry.camera import PinholeCamera
@@ -25,7 +27,8 @@ from lerobot_egoavflow.geometry.se3 import transform_points
 
 DEFAULT_DEPTH_WINDOW = 5  # pixels; odd side of the square window of the robust depth
 DEFAULT_DEPTH_RANGE_M = (0.1, 3.0)  # metres; D435 readings outside are rejected
-DEFAULT_MIN_VALID_FRACTION = 0.3  # share of in-range pixels a window needs for a depth reading
+DEFAULT_MIN_VALID_FRACTION = 0.3  # share of same-surface pixels a window needs for a depth reading
+DEFAULT_SAME_SURFACE_M = 0.015  # metres; window pixels farther than this from the centre are another surface
 
 
 def robust_depth_at(
@@ -34,12 +37,15 @@ def robust_depth_at(
     window: int = DEFAULT_DEPTH_WINDOW,
     depth_range_m: tuple[float, float] = DEFAULT_DEPTH_RANGE_M,
     min_valid_fraction: float = DEFAULT_MIN_VALID_FRACTION,
+    same_surface_m: float = DEFAULT_SAME_SURFACE_M,
 ) -> np.ndarray:
     """Median depth in a ``window x window`` patch around each pixel, NaN where unreliable.
 
-    Depth values of 0 (no measurement), non-finite or outside ``depth_range_m`` are ignored; a patch
-    needs at least ``min_valid_fraction`` of its pixels left, and its centre inside the image. The
-    median of a patch on a planar surface equals its centre value, while it rejects speckle and holes.
+    Depth values of 0 (no measurement), non-finite or outside ``depth_range_m`` are ignored. Of the
+    rest, only those within ``same_surface_m`` of the centre pixel (of the patch median when the centre
+    has no reading) count, so a patch straddling an occluding edge measures the tracked surface, not
+    its neighbour. A reading needs ``min_valid_fraction`` of the patch and the centre inside the image.
+    The median of a patch on a planar surface equals its centre value, while it rejects noise and holes.
 
     Args:
         depth_thw_m: depth images ``(T, H, W)`` in metres.
@@ -73,13 +79,15 @@ def robust_depth_at(
     lo, hi = depth_range_m
     with np.errstate(invalid="ignore"):
         ok = in_bounds & np.isfinite(patch) & (patch >= lo) & (patch <= hi)
-    enough = ok.sum(-1) >= max(1, int(np.ceil(min_valid_fraction * window * window)))
     patch = np.where(ok, patch, np.nan)
-    out = np.full(u.shape, np.nan)
-    sel = inside & enough
-    if np.any(sel):
-        out[sel] = np.nanmedian(patch[sel], axis=-1)
-    return out
+    centre = patch[..., (window * window) // 2]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN patches: no reading at all
+        ref = np.where(np.isfinite(centre), centre, np.nanmedian(patch, axis=-1))
+        same_surface = np.abs(patch - ref[..., None]) <= same_surface_m
+        value = np.nanmedian(np.where(same_surface, patch, np.nan), axis=-1)
+    enough = same_surface.sum(-1) >= max(1, int(np.ceil(min_valid_fraction * window * window)))
+    return np.where(inside & enough, value, np.nan)
 
 
 def hold_last_valid(points_tn3: np.ndarray, valid_tn: np.ndarray) -> np.ndarray:
@@ -113,6 +121,7 @@ def unproject_tracks(
     window: int = DEFAULT_DEPTH_WINDOW,
     depth_range_m: tuple[float, float] = DEFAULT_DEPTH_RANGE_M,
     min_valid_fraction: float = DEFAULT_MIN_VALID_FRACTION,
+    same_surface_m: float = DEFAULT_SAME_SURFACE_M,
 ) -> np.ndarray:
     """2D tracks and depth to the camera-frame 3D flow ``(T, N, 4)`` with the last-valid rule.
 
@@ -124,7 +133,7 @@ def unproject_tracks(
     vis = np.asarray(visibility_tn, dtype=bool)
     if tracks.shape[:2] != vis.shape or tracks.shape[-1] != 2:
         raise ValueError(f"tracks {tracks.shape} and visibility {vis.shape} disagree")
-    z = robust_depth_at(depth_thw_m, tracks, window, depth_range_m, min_valid_fraction)
+    z = robust_depth_at(depth_thw_m, tracks, window, depth_range_m, min_valid_fraction, same_surface_m)
     indicator = vis & np.isfinite(z)
     points = camera.unproject(tracks, np.where(indicator, z, 0.0))
     points = hold_last_valid(points, indicator)

@@ -1,0 +1,549 @@
+"""Writing converted episodes as a LeRobotDataset v3, safely and in parallel.
+
+Design (the datatrove porting pattern of LeRobot, one dataset per shard, then ``aggregate_datasets``):
+
+* Each raw episode is converted (:func:`~lerobot_egoavflow.conversion.convert.convert_episode`) and
+  written as its own one-episode LeRobotDataset (``create`` / ``add_frame`` / ``save_episode`` /
+  ``finalize``) in a staging folder next to the output, ``.<name>.partial/episodes/<episode>``. It is
+  written under a temporary name and renamed only after ``finalize()`` and a check that every video
+  has all its frames, so a finished shard is always complete. ``--workers K`` runs K such jobs in
+  separate processes.
+* When every episode is done, the shards are merged in the raw folder's (sorted) order with
+  ``lerobot.datasets.aggregate.aggregate_datasets``, the merged dataset is loaded back and checked,
+  the quality report is added, and only then is it moved to the output folder. An interrupted run
+  leaves the output folder untouched (absent, or the previous complete dataset).
+* ``--resume`` keeps the finished shards (and, when the output already exists, the episodes in it) and
+  converts only the rest; nothing is converted twice.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import multiprocessing
+import os
+import shutil
+import time
+import traceback
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from lerobot_egoavflow import features as feat
+
+from .convert import ConversionOptions, ConvertedEpisode, convert_episode
+from .quality import EpisodeQuality, read_report, write_report
+from .raw_format import (
+    BoardSpec,
+    RawFormatError,
+    list_episode_dirs,
+    probe_raw_episode,
+    read_board,
+)
+
+logger = logging.getLogger(__name__)
+
+SHARD_QUALITY_FILE = "meta/egoavflow_episode.json"
+STAGING_STATE_FILE = "conversion.json"
+ROBOT_TYPE = "egocentric_human"
+
+
+class ConversionError(RuntimeError):
+    """The conversion as a whole cannot proceed (output exists, incompatible resume, nothing to convert)."""
+
+
+@dataclass
+class WriterOptions:
+    video: bool = True  # store the colour frames as the video feature observation.images.ego
+    depth: bool = False  # store the depth frames as the depth-map video observation.images.depth
+    vcodec: str = "libsvtav1"  # RGB codec (LeRobot's RGBEncoderConfig); "h264" encodes faster
+    crf: int | None = None  # RGB quality (None = LeRobot's default for the codec)
+    encoder_threads: int | None = None  # encoder threads per worker (None = the codec decides)
+    robot_type: str = ROBOT_TYPE  # robot_type stored in info.json
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """What every episode of one dataset must share."""
+
+    fps: int
+    image_hw: tuple[int, int]
+    n_points: int
+
+    def features(self, writer: WriterOptions) -> dict[str, dict[str, Any]]:
+        return feat.dataset_features(self.n_points, self.image_hw, video=writer.video, depth=writer.depth)
+
+
+@dataclass
+class ConversionReport:
+    repo_id: str
+    root: Path
+    episodes: list[EpisodeQuality] = field(default_factory=list)  # dataset episodes, in index order
+    failures: dict[str, str] = field(default_factory=dict)  # skipped raw episodes and why
+    converted_now: list[str] = field(default_factory=list)  # episodes converted by this run
+    timings_s: dict[str, float] = field(default_factory=dict)  # summed per-stage seconds of this run
+    frames_now: int = 0  # frames converted by this run
+    wall_s: float = 0.0  # wall-clock seconds of this run
+    written: bool = False  # a dataset exists at ``root`` (False when no episode could be converted)
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+
+# ---------------------------------------------------------------------------------------------- one episode
+
+
+def _encoders(writer: WriterOptions):
+    from lerobot.configs import DepthEncoderConfig, RGBEncoderConfig
+
+    rgb_kwargs: dict[str, Any] = {"vcodec": writer.vcodec}
+    if writer.crf is not None:
+        rgb_kwargs["crf"] = writer.crf
+    # Still lossless HEVC 12-bit as LeRobot's default, but x265's fastest preset (about 3x faster) and
+    # quiet; depth_min = 0 keeps "no measurement" (0) as 0 through LeRobot's log quantiser.
+    depth = DepthEncoderConfig(
+        depth_min=0.0, preset="ultrafast", extra_options={"x265-params": "lossless=1:log-level=error"}
+    )
+    return RGBEncoderConfig(**rgb_kwargs), depth
+
+
+def _wait_for_encoder(dataset) -> None:
+    """Block while a streaming-encoder queue is full.
+
+    LeRobot's streaming encoder drops frames when its queue stays full for 0.1 s (right for live
+    recording); an offline conversion must never drop one, so it waits instead.
+    """
+    encoder = getattr(dataset.writer, "_streaming_encoder", None)
+    queues = getattr(encoder, "_frame_queues", {}) if encoder is not None else {}
+    for q in queues.values():
+        while q.full():
+            time.sleep(0.001)
+
+
+def _dropped_frames(dataset) -> int:
+    encoder = getattr(dataset.writer, "_streaming_encoder", None)
+    return int(sum(getattr(encoder, "_dropped_frames", {}).values())) if encoder is not None else 0
+
+
+def _video_frame_counts(root: Path) -> dict[str, int]:
+    import av
+
+    counts = {}
+    for path in sorted((root / "videos").rglob("*.mp4")):
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            n = stream.frames or sum(1 for _ in container.demux(stream) if _.size)
+        counts[str(path.relative_to(root))] = int(n)
+    return counts
+
+
+def write_episode_dataset(
+    episode: ConvertedEpisode,
+    repo_id: str,
+    root: str | Path,
+    spec: DatasetSpec,
+    writer: WriterOptions,
+    on_frame: Callable[[], None] | None = None,
+) -> None:
+    """Write ``episode`` as a new one-episode LeRobotDataset at ``root``.
+
+    Raises ``RuntimeError`` when a video lost frames (the folder is then incomplete: discard it).
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rgb_encoder, depth_encoder = _encoders(writer)
+    dataset = LeRobotDataset.create(
+        repo_id,
+        spec.fps,
+        spec.features(writer),
+        root=root,
+        robot_type=writer.robot_type,
+        use_videos=True,
+        rgb_encoder=rgb_encoder,
+        depth_encoder=depth_encoder,
+        streaming_encoding=True,
+        encoder_threads=writer.encoder_threads,
+    )
+    try:
+        for frame in episode.frames(video=writer.video, depth=writer.depth):
+            _wait_for_encoder(dataset)
+            dataset.add_frame(frame)
+            if on_frame is not None:
+                on_frame()
+        if _dropped_frames(dataset):
+            raise RuntimeError(f"the video encoder dropped {_dropped_frames(dataset)} frames")
+        dataset.save_episode()
+    finally:
+        dataset.finalize()
+    for path, n in _video_frame_counts(Path(root)).items():
+        if n != episode.num_frames:
+            raise RuntimeError(f"{path} has {n} frames, the episode {episode.num_frames}")
+
+
+def _check_spec(episode: ConvertedEpisode, spec: DatasetSpec, writer: WriterOptions) -> None:
+    if round(episode.fps) != spec.fps:
+        raise RawFormatError(
+            episode.name, "meta.json", "fps", f"{episode.fps} differs from the dataset's {spec.fps}"
+        )
+    if episode.flow.shape[1] != spec.n_points:
+        raise RawFormatError(
+            episode.name,
+            "cotracker",
+            "tracks",
+            f"{episode.flow.shape[1]} points, the dataset has {spec.n_points}",
+        )
+    if (writer.video or writer.depth) and episode.image_hw != spec.image_hw:
+        raise RawFormatError(
+            episode.name,
+            "rgb",
+            "size",
+            f"{episode.image_hw[::-1]} differs from the dataset's {spec.image_hw[::-1]}",
+        )
+
+
+def convert_to_shard(
+    episode_dir: Path,
+    shard_root: Path,
+    board: BoardSpec,
+    options: ConversionOptions,
+    writer: WriterOptions,
+    spec: DatasetSpec,
+    repo_id: str,
+    on_frame: Callable[[], None] | None = None,
+) -> tuple[EpisodeQuality, dict[str, float]]:
+    """Convert one episode and write it as a finished shard at ``shard_root`` (atomically)."""
+    opts = replace(options, keep_rgb=writer.video or writer.depth, keep_depth=writer.depth)
+    episode = convert_episode(episode_dir, board, opts)
+    _check_spec(episode, spec, writer)
+    tmp = shard_root.parent / f".tmp-{shard_root.name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        timings = dict(episode.timings_s)
+        start = (time.perf_counter(), time.process_time())
+        write_episode_dataset(episode, repo_id, tmp, spec, writer, on_frame)
+        timings["encoding"] = time.perf_counter() - start[0]
+        timings["encoding_cpu"] = time.process_time() - start[1]
+        (tmp / SHARD_QUALITY_FILE).write_text(json.dumps(episode.quality.to_dict(), indent=2) + "\n")
+        os.replace(tmp, shard_root)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return episode.quality, timings
+
+
+def _worker_init() -> None:
+    import cv2
+    import datasets
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    datasets.disable_progress_bars()
+    logging.getLogger().setLevel(logging.WARNING)
+    os.environ.setdefault("SVT_LOG", "1")
+
+
+def _shard_job(args: tuple) -> dict[str, Any]:
+    """Process-pool entry: never raises, returns the quality or the error line."""
+    episode_dir = args[0]
+    try:
+        quality, timings = convert_to_shard(*args)
+        return {"episode": episode_dir.name, "quality": quality.to_dict(), "timings": timings}
+    except RawFormatError as e:
+        return {"episode": episode_dir.name, "error": str(e)}
+    except Exception as e:  # a bug or an environment problem: keep the other episodes going
+        tb = traceback.format_exc(limit=6)
+        return {
+            "episode": episode_dir.name,
+            "error": f"episode '{episode_dir.name}': {type(e).__name__}: {e}\n{tb}",
+        }
+
+
+# ---------------------------------------------------------------------------------------------- a raw folder
+
+
+def _probe_spec(episode_dirs: list[Path]) -> tuple[DatasetSpec | None, dict[str, int]]:
+    """Spec from the first episode whose meta.json and tracks read, and frame counts (for progress)."""
+    spec = None
+    counts = {}
+    for d in episode_dirs:
+        counts[d.name] = len(list((d / "depth").glob("*.png"))) if (d / "depth").is_dir() else 0
+        if spec is not None:
+            continue
+        try:
+            fps, cam, n_points = probe_raw_episode(d)
+        except RawFormatError:
+            continue
+        spec = DatasetSpec(fps=round(fps), image_hw=(cam.height, cam.width), n_points=n_points)
+    return spec, counts
+
+
+def _staging_dir(root: Path) -> Path:
+    return root.parent / f".{root.name}.partial"
+
+
+def _is_complete_dataset(root: Path) -> bool:
+    return (root / "meta" / "info.json").is_file() and read_report(root) is not None
+
+
+def _state(
+    repo_id: str, spec: DatasetSpec, options: ConversionOptions, writer: WriterOptions
+) -> dict[str, Any]:
+    """What decides the dataset's content (not how fast it is made): a resume must match it."""
+    opts = {k: v for k, v in asdict(options).items() if k not in ("threads", "keep_rgb", "keep_depth")}
+    state = {
+        "repo_id": repo_id,
+        "spec": asdict(spec),
+        "writer": {k: v for k, v in asdict(writer).items() if k != "encoder_threads"},
+        "options": opts,
+    }
+    return json.loads(json.dumps(state))  # tuples -> lists, as they are read back
+
+
+def write_dataset(
+    raw_dir: str | Path,
+    repo_id: str,
+    root: str | Path | None,
+    options: ConversionOptions,
+    writer: WriterOptions,
+    workers: int = 1,
+    resume: bool = False,
+    push_to_hub: bool = False,
+    private: bool | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> ConversionReport:
+    """Convert ``raw_dir`` into the LeRobotDataset ``repo_id`` at ``root`` (see the module docstring)."""
+    import datasets
+    from tqdm.auto import tqdm
+
+    say = log or (lambda msg: tqdm.write(msg))
+    t_start = time.perf_counter()
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner for every video otherwise
+    bars = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()  # LeRobot's writer shows a "Map" bar per episode otherwise
+    try:
+        return _write_dataset(
+            raw_dir,
+            repo_id,
+            root,
+            options,
+            writer,
+            workers,
+            resume,
+            push_to_hub,
+            private,
+            progress,
+            say,
+            t_start,
+        )
+    finally:
+        if bars:
+            datasets.enable_progress_bars()
+
+
+def _write_dataset(
+    raw_dir, repo_id, root, options, writer, workers, resume, push_to_hub, private, progress, say, t_start
+) -> ConversionReport:
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+    from tqdm.auto import tqdm
+
+    raw = Path(raw_dir)
+    root = Path(root) if root is not None else HF_LEROBOT_HOME / repo_id
+    staging = _staging_dir(root)
+    board = read_board(raw)
+    episode_dirs = list_episode_dirs(raw)
+    if not episode_dirs:
+        raise ConversionError(f"{raw}: no episode folders found")
+
+    existing: list[EpisodeQuality] = []
+    spec, frame_counts = _probe_spec(episode_dirs)
+    if root.exists() and any(root.iterdir()):
+        if not resume:
+            raise ConversionError(
+                f"{root} already exists; pass --resume to add new episodes, or choose another --root"
+            )
+        if not _is_complete_dataset(root):
+            raise ConversionError(f"{root} exists but is not a dataset written by egoavflow-convert")
+        previous = read_report(root)
+        saved_spec = DatasetSpec(
+            **{**previous["options"]["spec"], "image_hw": tuple(previous["options"]["spec"]["image_hw"])}
+        )
+        if previous["options"] != _state(repo_id, saved_spec, options, writer):
+            raise ConversionError(
+                f"{root} was converted with other options or flags; rerun with the same ones"
+            )
+        existing = [EpisodeQuality.from_dict(e) for e in previous["episodes"]]
+        spec = saved_spec
+    if staging.exists() and not resume:
+        raise ConversionError(
+            f"an interrupted conversion was found at {staging}: pass --resume to continue it, or delete it"
+        )
+    state_path = staging / STAGING_STATE_FILE
+    if state_path.is_file():
+        saved = json.loads(state_path.read_text())
+        spec = DatasetSpec(saved["spec"]["fps"], tuple(saved["spec"]["image_hw"]), saved["spec"]["n_points"])
+        if saved != _state(repo_id, spec, options, writer):
+            raise ConversionError(
+                f"{staging} was started with other options or flags ({state_path}); "
+                "rerun with the same ones, or delete it to start over"
+            )
+    if spec is None:
+        spec = DatasetSpec(30, (480, 640), 1)  # every episode is unreadable; each will report why
+    (staging / "episodes").mkdir(parents=True, exist_ok=True)
+    state_path.write_text(json.dumps(_state(repo_id, spec, options, writer), indent=2) + "\n")
+    for tmp in (staging / "episodes").glob(".tmp-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    done_before = {q.episode for q in existing}
+    shards = {d.name: staging / "episodes" / d.name for d in episode_dirs}
+    todo = [d for d in episode_dirs if d.name not in done_before and not shards[d.name].is_dir()]
+    if resume and len(todo) < len(episode_dirs):
+        say(f"resuming: {len(episode_dirs) - len(todo)} episodes already converted, {len(todo)} to go")
+
+    report = ConversionReport(repo_id=repo_id, root=root)
+    bar_eps = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress)
+    bar_frames = tqdm(
+        total=sum(frame_counts[d.name] for d in todo), desc="frames", unit="fr", disable=not progress
+    )
+
+    def collect(result: dict[str, Any]) -> None:
+        name = result["episode"]
+        if "error" in result:
+            report.failures[name] = result["error"]
+            say(f"error: {result['error']}")
+        else:
+            report.converted_now.append(name)
+            report.frames_now += result["quality"]["num_frames"]
+            for k, v in result["timings"].items():
+                report.timings_s[k] = report.timings_s.get(k, 0.0) + v
+        bar_eps.update(1)
+
+    if workers > 1:  # share the cores: threads per worker process
+        per_worker = max(1, (os.cpu_count() or 1) // workers)
+        options = replace(options, threads=min(options.threads, per_worker))
+        if writer.encoder_threads is None:
+            writer = replace(writer, encoder_threads=per_worker)
+    jobs = [(d, shards[d.name], board, options, writer, spec, repo_id) for d in todo]
+    if workers <= 1:
+        for job in jobs:
+            before = bar_frames.n
+            result = _shard_job((*job, lambda: bar_frames.update(1)))
+            bar_frames.update(max(0, frame_counts[job[0].name] - (bar_frames.n - before)))
+            collect(result)
+    else:
+        # A fork server that has imported LeRobot once forks the workers: no per-worker import (~5 s
+        # each), and no fork of this possibly multi-threaded process.
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(
+            ["lerobot_egoavflow.conversion.dataset_writer", "lerobot.datasets.lerobot_dataset"]
+        )
+        n_proc = min(workers, len(jobs)) or 1
+        with ProcessPoolExecutor(max_workers=n_proc, mp_context=ctx, initializer=_worker_init) as pool:
+            futures = {pool.submit(_shard_job, job): job[0].name for job in jobs}
+            for fut in as_completed(futures):
+                collect(fut.result())
+                bar_frames.update(frame_counts[futures[fut]])
+    bar_eps.close()
+    bar_frames.close()
+
+    # Merge: the existing output first, then the finished shards in raw order.
+    finished = [d.name for d in episode_dirs if d.name not in done_before and shards[d.name].is_dir()]
+    report.episodes = existing
+    if finished:
+        qualities = existing + [
+            EpisodeQuality.from_dict(json.loads((shards[n] / SHARD_QUALITY_FILE).read_text()))
+            for n in finished
+        ]
+        sources = ([root] if existing else []) + [shards[n] for n in finished]
+        merged = staging / "merged"
+        _merge(repo_id, sources, merged, expected_frames=sum(q.num_frames for q in qualities))
+        write_report(merged, qualities, report.failures, _state(repo_id, spec, options, writer))
+        _move_into_place(merged, root)
+        report.episodes = qualities
+    shutil.rmtree(staging, ignore_errors=True)
+    report.written = bool(report.episodes)
+    if push_to_hub and report.written:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        LeRobotDataset(repo_id, root=root).push_to_hub(private=private)
+    report.wall_s = time.perf_counter() - t_start
+    return report
+
+
+@contextlib.contextmanager
+def _typed_data_parquet(features: dict[str, dict[str, Any]]):
+    """Let ``aggregate_datasets`` write multi-dimensional features such as ``observation.flow (N, 4)``.
+
+    LeRobot 0.6.1's aggregation rebuilds data parquet files from pandas with ``pa.Table.from_pandas``
+    without a schema, which cannot infer nested 2-D arrays (ArrowTypeError). Within this context it
+    uses LeRobot's own typed writer instead (the one it uses for image datasets, which builds the
+    table from the dataset features); everything else is LeRobot's code.
+    """
+    from lerobot.datasets import aggregate
+    from lerobot.datasets.feature_utils import get_hf_features_from_features
+    from lerobot.datasets.io_utils import to_parquet_with_hf_images
+
+    hf_features = get_hf_features_from_features(features)
+    original = aggregate.to_parquet_one_row_group_per_episode
+
+    def to_parquet(df, path) -> None:
+        if set(df.columns) != set(hf_features):
+            return original(df, path)
+        to_parquet_with_hf_images(df, path, features=hf_features)  # typed by the features, per episode
+
+    aggregate.to_parquet_one_row_group_per_episode = to_parquet
+    try:
+        yield
+    finally:
+        aggregate.to_parquet_one_row_group_per_episode = original
+
+
+def _merge(repo_id: str, sources: list[Path], merged: Path, expected_frames: int) -> None:
+    """Aggregate ``sources`` into ``merged`` and load it back to check that nothing is missing."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if merged.exists():
+        shutil.rmtree(merged)
+    features = LeRobotDatasetMetadata(repo_id, root=sources[0]).features
+    with _typed_data_parquet(features):
+        aggregate_datasets(
+            repo_ids=[f"{repo_id}-part{i}" for i in range(len(sources))],
+            aggr_repo_id=repo_id,
+            roots=sources,
+            aggr_root=merged,
+            # Appending re-reads typed 2-D columns through pandas, which cannot concatenate them;
+            # one data file per source episode avoids that (videos are still concatenated).
+            concatenate_data=False,
+        )
+    check = LeRobotDataset(repo_id, root=merged)
+    if check.num_frames != expected_frames:
+        raise ConversionError(
+            f"merged dataset at {merged} has {check.num_frames} frames, expected {expected_frames}"
+        )
+    counts = _video_frame_counts(merged)
+    for key in check.meta.video_keys:
+        n = sum(v for k, v in counts.items() if k.startswith(f"videos/{key}/"))
+        if n != expected_frames:
+            raise ConversionError(f"merged videos of {key} hold {n} frames, expected {expected_frames}")
+
+
+def _move_into_place(merged: Path, root: Path) -> None:
+    """Put the finished dataset at ``root``; a previous one is removed only after the swap."""
+    root.parent.mkdir(parents=True, exist_ok=True)
+    old = None
+    if root.exists():
+        old = root.parent / f".{root.name}.old"
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(root, old)
+    os.replace(merged, root)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
