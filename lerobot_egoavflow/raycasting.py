@@ -176,7 +176,7 @@ class StepwiseMeshOcclusion:
         grid = np.stack(np.unravel_index(np.arange(T), (side, side, side)), axis=-1).astype(np.float64)
         # Offsets centred on the origin keep the largest float32 coordinate as small as possible.
         self.offset_t3 = (grid - (side - 1) / 2) * spacing
-        self._shift_t3 = self.offset_t3 - self.center  # marker frame -> BVH coordinates of step t
+        self.shift_t3 = self.offset_t3 - self.center  # marker frame -> BVH coordinates of step t
         stacked = (vertices_tv3 - self.center + self.offset_t3[:, None, :]).reshape(T * V, 3)
         faces_all = (faces_f3[None, :, :] + (np.arange(T, dtype=np.int32) * V)[:, None, None]).reshape(-1, 3)
         self.scene = _new_scene(stacked.astype(np.float32), faces_all) if len(faces_f3) else None
@@ -245,7 +245,7 @@ class StepwiseMeshOcclusion:
         s0, s1 = np.take(s0, live), np.take(s1, live)
         start = np.take(origins_n3, live, axis=0)
         start += s0[:, None] * d
-        start += np.take(self._shift_t3, np.take(step_n, live), axis=0)
+        start += np.take(self.shift_t3, np.take(step_n, live), axis=0)
         out[live] = occluded_query(
             self.scene,
             start.astype(np.float32),

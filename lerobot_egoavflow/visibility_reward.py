@@ -20,8 +20,12 @@ from typing import Literal
 import numpy as np
 import trimesh
 
-from lerobot_egoavflow.geometry import PinholeCamera, make_transform, rot6d_to_matrix, rotvec_to_matrix
-from lerobot_egoavflow.raycasting import MeshOcclusion, StepwiseMeshOcclusion, segment_far_parameter
+from lerobot_egoavflow.geometry import PinholeCamera, make_transform, rotvec_to_matrix
+from lerobot_egoavflow.raycasting import (
+    MeshOcclusion,
+    StepwiseMeshOcclusion,
+    occluded_query,
+)
 
 
 @dataclass
@@ -142,11 +146,52 @@ def perturb_camera_poses(
 # --- the per-replan reward --------------------------------------------------------------------------
 
 
+def _rot6d_to_matrix(r6_mt6: np.ndarray) -> np.ndarray:
+    """:func:`rot6d_to_matrix` written out per component: bit-identical, without ``np.cross``'s and
+    ``np.linalg.norm``'s per-call overhead (the reward decodes a few hundred poses per call)."""
+    a0, a1, a2, b0, b1, b2 = (r6_mt6[..., k] for k in range(6))
+    n = np.maximum(np.sqrt(a0 * a0 + a1 * a1 + a2 * a2), 1e-9)
+    x0, x1, x2 = a0 / n, a1 / n, a2 / n
+    z0, z1, z2 = x1 * b2 - x2 * b1, x2 * b0 - x0 * b2, x0 * b1 - x1 * b0
+    n = np.maximum(np.sqrt(z0 * z0 + z1 * z1 + z2 * z2), 1e-9)
+    z0, z1, z2 = z0 / n, z1 / n, z2 / n
+    y0, y1, y2 = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
+    return np.stack([x0, y0, z0, x1, y1, z1, x2, y2, z2], axis=-1).reshape(*r6_mt6.shape[:-1], 3, 3)
+
+
+class _SegmentLayout:
+    """Per-replan arrays for ``K = B * T`` camera poses (B per step), stored component-major.
+
+    Segment quantities are ``(3, N, K)`` or ``(N, K)`` with the camera index ``k = b * T + t``
+    innermost: per-camera quantities ``(3, K)`` broadcast along the outer axes, so every numpy
+    operation runs on long contiguous rows (numpy's short inner loops over 3 components or N points
+    are what made the straightforward layout slow). The pass writes into buffers allocated here once
+    per replan rather than into fresh temporaries. Rays go to Embree in this order (measured: the
+    order of the rays does not change Embree's time here).
+    """
+
+    def __init__(self, q_tn3: np.ndarray, B: int, robot: StepwiseMeshOcclusion | None):
+        T, N = q_tn3.shape[:2]
+        K = B * T
+        self.q_3nk = np.ascontiguousarray(np.tile(q_tn3.transpose(2, 1, 0), (1, 1, B)))
+        self.k_of_s = np.tile(np.arange(K), N)  # camera of each segment (flat index into (N, K))
+        if robot is not None:  # each camera's step box and its shift into the robot BVH, (3, K)
+            self.box_lo_3k = np.ascontiguousarray(np.tile(robot.box_lo_t3.T, (1, B)))
+            self.box_hi_3k = np.ascontiguousarray(np.tile(robot.box_hi_t3.T, (1, B)))
+            self.shift_3k = np.ascontiguousarray(np.tile(robot.shift_t3.T, (1, B)))
+        self.d_3nk, self.p_3nk, self.a_3nk, self.b_3nk, self.e_3nk = (np.empty((3, N, K)) for _ in range(5))
+        self.length_nk, self.tfar_nk, self.s0_nk, self.s1_nk, self.tmp_nk = (
+            np.empty((N, K)) for _ in range(5)
+        )
+        self.visible_nk, self.mask_nk = np.empty((N, K), dtype=bool), np.empty((N, K), dtype=bool)
+
+
 class VisibilityReward:
     """The total reward of Eq. (r_total) for batches of candidate camera trajectories.
 
-    Call :meth:`prepare` once per replan (it builds the acceleration structures), then call the
-    object on as many candidate batches as the sampler needs.
+    Call :meth:`prepare` once per replan (it builds the acceleration structures and everything that
+    does not depend on the candidates), then call the object on as many candidate batches as the
+    sampler needs. One object scores one batch at a time (it reuses its buffers).
     """
 
     def __init__(self, camera: PinholeCamera, config: RewardConfig | None = None):
@@ -191,6 +236,8 @@ class VisibilityReward:
                     f"VisibilityReward.prepare: robot_vertices_tv3 must be ({T}, V, 3), got {rv.shape}"
                 )
             self._robot = StepwiseMeshOcclusion(rv, robot_faces_f3, num_threads=threads)
+            if self._robot.scene is None:
+                self._robot = None
         # The scene BVH is kept across replans while the mesh is unchanged (trimesh hashes its arrays).
         key = None if scene_mesh is None or len(scene_mesh.faces) == 0 else hash(scene_mesh)
         if key != self._scene_key:
@@ -201,6 +248,12 @@ class VisibilityReward:
         self.query_points_tn3 = q
         self.gripper_pos_t3 = a[:, :3]
         self._dpos, self._dR = perturbation_rotations(T, self.config)
+        # The perturbations with the nominal pose first (dR = I, dpos = 0), component-major (3, [3,] P, T).
+        dR_pt33 = np.concatenate([np.broadcast_to(np.eye(3), (1, T, 3, 3)), np.swapaxes(self._dR, 0, 1)])
+        dpos_pt3 = np.concatenate([np.zeros((1, T, 3)), np.swapaxes(self._dpos, 0, 1)])
+        self._dR_pt33 = np.ascontiguousarray(dR_pt33)
+        self._dpos_3pt = np.ascontiguousarray(dpos_pt3.transpose(2, 0, 1))
+        self._layouts: dict[int, _SegmentLayout] = {}
         self._prepared = True
 
     @property
@@ -214,58 +267,155 @@ class VisibilityReward:
                 "VisibilityReward: call prepare(...) once per replan before scoring candidates"
             )
 
+    def _layout(self, B: int) -> _SegmentLayout:
+        """The segment layout for ``B`` poses per step (built on first use, kept for the replan)."""
+        if B not in self._layouts:
+            self._layouts[B] = _SegmentLayout(self.query_points_tn3, B, self._robot)
+        return self._layouts[B]
+
     def visibility(self, T_marker_cam_bt44: np.ndarray) -> np.ndarray:
         """r^vis_{t,i} = s_{t,i} f_{t,i} for camera poses ``(*B, T, 4, 4)``: ``(*B, T, N)`` bool."""
         self._check_prepared()
         T_all = np.asarray(T_marker_cam_bt44, dtype=np.float64)
-        T = self.horizon
+        T, N = self.query_points_tn3.shape[:2]
         if T_all.shape[-3:] != (T, 4, 4):
             raise ValueError(f"VisibilityReward: camera poses must be (..., {T}, 4, 4), got {T_all.shape}")
-        vis = self._visibility(T_all[..., :3, 3].reshape(-1, T, 3), T_all[..., :3, :3].reshape(-1, T, 3, 3))
-        return vis.reshape(*T_all.shape[:-3], T, -1)
+        T_k44 = T_all.reshape(-1, 4, 4)
+        visible_nk, _ = self._visibility(
+            np.ascontiguousarray(T_k44[:, :3, 3].T), np.ascontiguousarray(T_k44[:, :3, :3].transpose(1, 2, 0))
+        )
+        return visible_nk.reshape(N, -1, T).transpose(1, 2, 0).reshape(*T_all.shape[:-3], T, N)
 
-    def _visibility(self, c_bt3: np.ndarray, R_bt33: np.ndarray) -> np.ndarray:
-        """One pass over all segments: the field-of-view test, then the scene's and the robot's
-        occlusion queries for the segments in view (the robot's skipping those the scene blocks)."""
-        q = self.query_points_tn3
-        T, N = q.shape[:2]
-        d_btn3 = q[None] - c_bt3[:, :, None, :]  # segment vectors q - c
-        visible = self.camera.sees(d_btn3 @ R_bt33, self.config.margin_px)  # rows of (R^T (q - c))^T
-        if self._scene is None and self._robot is None:
-            return visible
-        visible = visible.reshape(-1)
-        idx = np.flatnonzero(visible)
-        bt = idx // N
-        d = np.take(d_btn3.reshape(-1, 3), idx, axis=0)  # np.take: much faster than fancy indexing
-        c = np.take(c_bt3.reshape(-1, 3), bt, axis=0)
-        tfar = segment_far_parameter(np.sqrt(np.einsum("ij,ij->i", d, d)), self.config.surface_eps)
-        blocked = np.zeros(len(idx), dtype=bool)
-        if self._scene is not None:
-            blocked = self._scene.rays_blocked(c, d, tfar)
-        if self._robot is not None:
-            blocked |= self._robot.rays_blocked(c, d, tfar, bt % T, skip_n=blocked)
-        visible[idx[blocked]] = False
-        return visible.reshape(-1, T, N)
+    def _visibility(self, c_3k: np.ndarray, R_33k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """All ``N x K`` segments of ``K = B * T`` camera poses (``k = b * T + t``; centres ``(3, K)``,
+        rotations ``(3, 3, K)``) in one pass: ``(visible (N, K) bool, |q - c| (N, K))``.
+
+        The field-of-view test, the segment parameters and the robot-box clip run on the whole
+        layout at once; only the segments in view go to the scene's occlusion query, and only those
+        in view, not blocked by the scene and crossing their step's robot box to the robot's. The
+        returned arrays are the layout's buffers, overwritten by the next call.
+        """
+        K = c_3k.shape[1]
+        cam = self.camera
+        m = self.config.margin_px
+        w = self._layout(K // self.query_points_tn3.shape[0])
+        d, p, tmp = w.d_3nk, w.p_3nk, w.a_3nk
+        np.subtract(w.q_3nk, c_3k[:, None], out=d)  # segment vectors q - c
+        # Camera-frame coordinates p_l = sum_j d_j R_jl (rows of (R^T (q - c))^T), then PinholeCamera.sees.
+        np.multiply(R_33k[0][:, None], d[0], out=p)
+        p += np.multiply(R_33k[1][:, None], d[1], out=tmp)
+        p += np.multiply(R_33k[2][:, None], d[2], out=tmp)
+        x, y, z = p
+        inv_z, visible, mask = w.tmp_nk, w.visible_nk, w.mask_nk
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(1.0, z, out=inv_z)  # read only where z > 0
+            x *= cam.fx
+            x *= inv_z
+            x += cam.cx
+            y *= cam.fy
+            y *= inv_z
+            y += cam.cy
+            np.greater(z, 0.0, out=visible)
+            visible &= np.greater_equal(x, m, out=mask)
+            visible &= np.less(x, cam.width - m, out=mask)
+            visible &= np.greater_equal(y, m, out=mask)
+            visible &= np.less(y, cam.height - m, out=mask)
+        dd = np.multiply(d, d, out=tmp)
+        length = np.add(dd[0], dd[1], out=w.length_nk)  # the order np.linalg.norm sums in (r_close)
+        length += dd[2]
+        np.sqrt(length, out=length)
+        if self._scene is not None or self._robot is not None:
+            self._occlude(c_3k, w)
+        return visible, length
+
+    def _occlude(self, c_3k: np.ndarray, w: _SegmentLayout) -> None:
+        """Clear ``w.visible_nk`` where the scene or the robot blocks the segment.
+
+        Rays are handed to Embree as transposed views of the component-major arrays (embreex reads
+        any strides), so no row-major copies are made.
+        """
+        visible = w.visible_nk
+        flat = visible.reshape(-1)
+        d_3s = w.d_3nk.reshape(3, -1)
+        with np.errstate(divide="ignore"):  # segment_far_parameter, into the layout's buffer
+            tfar_nk = np.divide(self.config.surface_eps, w.length_nk, out=w.tfar_nk)
+        np.subtract(1.0, tfar_nk, out=tfar_nk)
+        scene, robot = self._scene, self._robot
+        if scene is not None:
+            s_idx = np.flatnonzero(flat)
+            if len(s_idx) == 0:
+                return
+            tfar = tfar_nk.reshape(-1).take(s_idx)
+            origins_3k = (c_3k - scene.center[:, None]).astype(np.float32)
+            blocked = occluded_query(
+                scene.scene,
+                origins_3k.take(w.k_of_s.take(s_idx), axis=1).T,
+                d_3s.take(s_idx, axis=1).astype(np.float32).T,
+                np.maximum(tfar, 0.0).astype(np.float32),
+                scene.num_threads,
+            )
+            blocked &= tfar > 0
+            flat[s_idx[blocked]] = False
+        if robot is None:
+            return
+        # Slab test against each segment's step box: StepwiseMeshOcclusion.clip_to_step_boxes on the layout.
+        inv, a, b, near = w.p_3nk, w.a_3nk, w.b_3nk, w.e_3nk
+        s0, s1, tmp, crossing = w.s0_nk, w.s1_nk, w.tmp_nk, w.mask_nk
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(1.0, w.d_3nk, out=inv)
+            np.multiply((w.box_hi_3k - c_3k)[:, None], inv, out=b)
+            np.multiply((w.box_lo_3k - c_3k)[:, None], inv, out=a)
+            np.minimum(a, b, out=near)
+            far = np.maximum(a, b, out=b)
+            np.maximum(np.maximum(near[0], near[1], out=s0), np.maximum(near[2], 0.0, out=tmp), out=s0)
+            np.minimum(np.minimum(far[0], far[1], out=s1), np.minimum(far[2], tfar_nk, out=tmp), out=s1)
+            np.greater_equal(s1, s0, out=crossing)
+        crossing &= visible
+        s_idx = np.flatnonzero(crossing)
+        if len(s_idx) == 0:
+            return
+        k_idx = w.k_of_s.take(s_idx)
+        d = d_3s.take(s_idx, axis=1)
+        s0, s1 = s0.reshape(-1).take(s_idx), s1.reshape(-1).take(s_idx)
+        start = c_3k.take(k_idx, axis=1)
+        start += s0 * d
+        start += w.shift_3k.take(k_idx, axis=1)
+        blocked = occluded_query(
+            robot.scene,
+            start.astype(np.float32).T,
+            d.astype(np.float32).T,
+            (s1 - s0).astype(np.float32),
+            robot.num_threads,
+        )
+        flat[s_idx[blocked]] = False
 
     def __call__(self, camera_pose_mt9: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Total reward ``(M,)`` and its terms ``{"vis", "close", "margin", "safe"}`` (each ``(M,)``)."""
         self._check_prepared()
         v = np.asarray(camera_pose_mt9, dtype=np.float64)
-        T = self.horizon
+        T, N = self.query_points_tn3.shape[:2]
         if v.ndim != 3 or v.shape[1:] != (T, 9):
             raise ValueError(f"VisibilityReward: camera_pose_mt9 must be (M, {T}, 9), got {v.shape}")
-        if not np.all(np.isfinite(v)):
+        if not np.isfinite(v).all():
             raise ValueError("VisibilityReward: camera_pose_mt9 contains NaN or inf")
         cfg = self.config
-        M = len(v)
-        # The nominal poses and their J perturbations, (M, 1 + J, T, ...), scored in one pass.
-        R_all, c_all = perturb_poses(rot6d_to_matrix(v[..., 3:9]), v[..., :3], self._dpos, self._dR)
-        visible = self._visibility(c_all.reshape(-1, T, 3), R_all.reshape(-1, T, 3, 3))
-        vis = r_vis(visible.reshape(M, 1 + cfg.n_perturb, T, -1))  # (M, 1 + J)
+        M, P = len(v), 1 + cfg.n_perturb
+        # The nominal poses and their J perturbations (as perturb_poses), k = (m * P + p) * T + t:
+        # R_all = R dR, c_all = c + dpos, with dR = I and dpos = 0 at p = 0 (exact).
+        R_all = np.matmul(_rot6d_to_matrix(v[..., 3:9])[:, None], self._dR_pt33)  # (M, P, T, 3, 3)
+        R_33k = R_all.transpose(3, 4, 0, 1, 2).reshape(3, 3, -1)
+        c_3k = (v[..., :3].transpose(2, 0, 1)[:, :, None] + self._dpos_3pt[:, None]).reshape(3, -1)
+        visible_nk, length_nk = self._visibility(c_3k, R_33k)
+        # R_vis of every pose: the count of visible segments over T N, exactly r_vis's mean of 0 / 1.
+        vis = visible_nk.reshape(N, M, P, T).sum(axis=(0, 3)) / (T * N)  # (M, 1 + J)
+        # R_close from the nominal segments' lengths |q - c| (the numbers r_close computes), (M, T, N).
+        d_mtn = np.ascontiguousarray(length_nk.reshape(N, M, P, T)[:, :, 0].transpose(1, 2, 0))
+        if cfg.close_mode == "peak":
+            d_mtn = np.abs(d_mtn - cfg.close_peak)
         terms = {
             "vis": vis[:, 0],
-            "close": r_close(v[..., :3], self.query_points_tn3, cfg.close_mode, cfg.close_peak),
-            "margin": r_margin(vis[:, 1:], cfg.lambda_var) if cfg.n_perturb else np.zeros(len(v)),
+            "close": np.exp(-d_mtn).mean(axis=(-2, -1)),
+            "margin": r_margin(vis[:, 1:], cfg.lambda_var) if cfg.n_perturb else np.zeros(M),
             "safe": r_safe(v[..., :3], self.gripper_pos_t3, cfg.sigma_safe),
         }
         total = (

@@ -38,9 +38,10 @@ def test_register_third_party_plugins_imports_and_registers(tmp_path):
 
 
 def test_no_generic_top_level_modules_installed(tmp_path):
+    # `tests` is left out: draccus itself installs a top-level `tests` package.
     code = (
         "import importlib.util, json\n"
-        "names = ['conversion', 'policies', 'configs', 'benchmarks']  # (draccus itself installs a 'tests' package)\n"
+        "names = ['conversion', 'policies', 'configs', 'benchmarks']\n"
         "print(json.dumps({n: importlib.util.find_spec(n) is not None for n in names}))\n"
     )
     found = json.loads(_run_isolated(code, tmp_path))
@@ -48,6 +49,7 @@ def test_no_generic_top_level_modules_installed(tmp_path):
     code = (
         "import lerobot_egoavflow.conversion as c, lerobot_egoavflow.policies as p\n"
         "from lerobot_egoavflow.configs import config_path\n"
-        "print(config_path('robots/wx250s.urdf').is_file() and config_path('robots/z1_d435.urdf').is_file())\n"
+        "urdfs = [config_path(f'robots/{n}.urdf') for n in ('wx250s', 'z1_d435')]\n"
+        "print(all(p.is_file() for p in urdfs))\n"
     )
     assert _run_isolated(code, tmp_path) == "True"

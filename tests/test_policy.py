@@ -503,3 +503,33 @@ def test_save_and_load_round_trip_gives_identical_actions(dataset_root, tmp_path
 def test_processor_factory_is_importable_by_name():
     pre, post = make_egoavflow_pre_post_processors(features_config())
     assert pre.name == "policy_preprocessor" and post.name == "policy_postprocessor"
+
+
+def test_cached_condition_denoiser_matches_the_plain_network():
+    """Conditions encoded once (keys / values shared by each row's candidates) give the network's output."""
+    cfg = features_config(view_sampling="svdd")
+    from lerobot_egoavflow.policies.egoavflow.view_policy import ViewPolicy
+
+    model = ViewPolicy(cfg, N_POINTS).eval()
+    with torch.no_grad():
+        for p in model.parameters():  # the zero-initialised output layer would hide any difference
+            p.normal_(0.0, 0.1, generator=torch.Generator().manual_seed(p.numel()))
+    batch = training_batch(cfg, batch_size=2)
+    h, M = cfg.n_obs_steps, 4
+    conditions = ViewPolicy.conditions(
+        batch[FLOW][:, :h], batch[CAMERA_POSE][:, :h], batch[ACTION][:, :, :10]
+    )
+    repeated = {k: c.repeat_interleave(M, dim=0) for k, c in conditions.items()}
+    x = torch.randn(2 * M, cfg.horizon, 9, generator=torch.Generator().manual_seed(1))
+    t = torch.tensor([90, 90, 90, 90, 30, 30, 30, 30])
+    with torch.no_grad():
+        expected = model.net(x, t, repeated)
+        torch.testing.assert_close(model.denoiser(conditions, repeats=M)(x, t), expected)
+        # Identical candidates (SVDD's first step) are computed once and repeated.
+        same = x[::M].repeat_interleave(M, dim=0)
+        torch.testing.assert_close(
+            model.denoiser(conditions, repeats=M)(same, t), model.net(same, t, repeated)
+        )
+        torch.testing.assert_close(
+            model.denoiser(conditions)(x[:2], t[::M]), model.net(x[:2], t[::M], conditions)
+        )

@@ -293,3 +293,25 @@ def test_threaded_queries_match_single_threaded():
     )
     np.testing.assert_array_equal(one, three)
     assert 0.2 < one.mean() < 0.9
+
+
+def test_fused_pass_reproduces_the_term_functions_exactly():
+    """The reward's one-pass terms equal the paper-formula functions on the same poses, bit for bit."""
+    rng = np.random.default_rng(7)
+    scene, robot_tv3, robot_f3, q, T_cam = random_scene(rng)
+    T = q.shape[0]
+    gripper = np.concatenate([q.mean(axis=1), np.zeros((T, 7))], axis=1)
+    v = camera_pose9_from_transform(T_cam)
+    v = np.concatenate([v, v + rng.normal(size=v.shape) * 0.05])  # some points leave the view
+    for close_mode in ("paper", "peak"):
+        config = RewardConfig(n_perturb=3, close_mode=close_mode, seed=2)
+        reward = VisibilityReward(CAMERA, config)
+        reward.prepare(q, gripper, robot_tv3, robot_f3, scene)
+        _, terms = reward(v)
+        T_all = perturb_camera_poses(camera_pose9_to_transform(v), reward._dpos, reward._dR)
+        vis_all = r_vis(reward.visibility(T_all))  # (M, 1 + J)
+        np.testing.assert_array_equal(terms["vis"], vis_all[:, 0])
+        np.testing.assert_array_equal(terms["margin"], r_margin(vis_all[:, 1:], config.lambda_var))
+        np.testing.assert_array_equal(terms["close"], r_close(v[..., :3], q, close_mode, config.close_peak))
+        np.testing.assert_array_equal(terms["safe"], r_safe(v[..., :3], gripper[:, :3], config.sigma_safe))
+        assert 0 < terms["vis"].mean() < 1

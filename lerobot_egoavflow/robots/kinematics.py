@@ -9,6 +9,8 @@ the visibility reward ray-casts it once per replan for the 24 predicted poses.
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,6 +63,25 @@ class IKResult:
     rotation_error: np.ndarray
 
 
+@contextmanager
+def torch_threads(num_threads: int | None) -> Iterator[None]:
+    """Run the block with ``num_threads`` torch intra-op threads (None: leave the setting alone).
+
+    FK and IK tensors are tiny (a few hundred 4x4 matrices): a second thread only adds
+    synchronisation, and on a loaded 2-core machine it waits for the other core (IK of 24 poses
+    measured 8 ms with one thread, 200-600 ms with two). The previous setting is restored after.
+    """
+    previous = torch.get_num_threads()
+    if num_threads is None or num_threads == previous:
+        yield
+        return
+    torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 def _strip_mujoco_element(urdf_xml: str) -> str:
     """Remove the ``<mujoco>`` extension element, which the URDF parser would report as unknown."""
     root = ET.fromstring(urdf_xml)
@@ -91,8 +112,11 @@ class RobotKinematics:
         device: str | torch.device = "cpu",
         ik_config: IKConfig | None = None,
         cylinder_sections: int = 16,
+        num_threads: int | None = 1,
     ) -> None:
+        """``num_threads``: torch intra-op threads while computing FK / IK (see :func:`torch_threads`)."""
         self.config = config
+        self.num_threads = num_threads
         self.dtype = dtype
         self.device = torch.device(device)
         self.ik_config = ik_config or IKConfig()
@@ -173,7 +197,7 @@ class RobotKinematics:
 
     def _fk_tensor(self, q: np.ndarray, finger_b=None) -> np.ndarray:
         """All frames ``(B, L, 4, 4)`` in ``self.link_names`` order."""
-        with torch.no_grad():
+        with torch.no_grad(), torch_threads(self.num_threads):
             T_lb44 = self.chain.forward_kinematics_tensor(self._chain_q(q, finger_b))
         return T_lb44.cpu().numpy().astype(np.float64).transpose(1, 0, 2, 3)
 
@@ -334,7 +358,7 @@ class RobotKinematics:
         seeds_brd[:, 1:] = self._rng.uniform(lower, upper, size=(B, R, len(columns)))
         solver.initial_config = torch.as_tensor(seeds_brd, dtype=self.dtype, device=self.device)
         goal = pk.Transform3d(matrix=torch.as_tensor(T_goal, dtype=self.dtype, device=self.device))
-        with torch.no_grad():
+        with torch.no_grad(), torch_threads(self.num_threads):
             solution = solver.solve(goal)
         cand_brd = solution.solutions.cpu().numpy().astype(np.float64)
         # A revolute joint's angle is defined modulo 2 pi: shift it towards the middle of its range

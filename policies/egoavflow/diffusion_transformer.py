@@ -40,15 +40,34 @@ class Attention(nn.Module):
         self.k_norm = nn.RMSNorm(self.head_dim)
         self.to_out = nn.Linear(dim, dim)
 
-    def forward(self, x: Tensor, context: Tensor | None = None) -> Tensor:
-        context = x if context is None else context
+    def context_kv(self, context: Tensor) -> tuple[Tensor, Tensor]:
+        """Normalised keys and values of ``context (B, L, D)``, each ``(B, heads, L, head_dim)``."""
+        k, v = self.to_kv(context).view(context.shape[0], -1, 2, self.num_heads, self.head_dim).unbind(2)
+        return self.k_norm(k.transpose(1, 2)), v.transpose(1, 2)
+
+    def forward(
+        self, x: Tensor, context: Tensor | None = None, kv: tuple[Tensor, Tensor] | None = None
+    ) -> Tensor:
+        """Attend from ``x (B, L, D)`` to ``context`` (``x`` itself when None), or to precomputed
+        :meth:`context_kv` ``kv`` of ``B / r`` contexts, each shared by ``r`` consecutive rows of ``x``."""
         B, L, D = x.shape
-        q = self.to_q(x).view(B, L, self.num_heads, self.head_dim).transpose(1, 2)
-        k, v = self.to_kv(context).view(B, -1, 2, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(
-            self.q_norm(q), self.k_norm(k), v, dropout_p=self.dropout if self.training else 0.0
-        )
-        return self.to_out(out.transpose(1, 2).reshape(B, L, D))
+        H, hd = self.num_heads, self.head_dim
+        q = self.q_norm(self.to_q(x).view(B, L, H, hd).transpose(1, 2))
+        k, v = self.context_kv(x if context is None else context) if kv is None else kv
+        dropout = self.dropout if self.training else 0.0
+        if k.shape[0] == B:
+            return self.to_out(
+                F.scaled_dot_product_attention(q, k, v, dropout_p=dropout).transpose(1, 2).reshape(B, L, D)
+            )
+        # Rows sharing a context attend to the same keys: fold them into the query axis, which is exact
+        # (attention treats every query on its own) and runs one attention of batch B / r.
+        Bc = k.shape[0]
+        if B % Bc:
+            raise ValueError(f"Attention: {B} queries cannot share {Bc} precomputed contexts")
+        r = B // Bc
+        q = q.view(Bc, r, H, L, hd).transpose(1, 2).reshape(Bc, H, r * L, hd)
+        out = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout)
+        return self.to_out(out.view(Bc, H, r, L, hd).permute(0, 2, 3, 1, 4).reshape(B, L, D))
 
 
 class DiTBlock(nn.Module):
@@ -66,9 +85,11 @@ class DiTBlock(nn.Module):
             nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Dropout(dropout), nn.Linear(hidden, dim)
         )
 
-    def forward(self, x: Tensor, condition: Tensor) -> Tensor:
+    def forward(
+        self, x: Tensor, condition: Tensor | None, condition_kv: tuple[Tensor, Tensor] | None = None
+    ) -> Tensor:
         x = x + self.self_attn(self.norm_self(x))
-        x = x + self.cross_attn(self.norm_cross(x), condition)
+        x = x + self.cross_attn(self.norm_cross(x), condition, condition_kv)
         return x + self.ff(self.norm_ff(x))
 
 
@@ -115,18 +136,37 @@ class DiffusionTransformer(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, sample: Tensor, timestep: Tensor, conditions: dict[str, Tensor]) -> Tensor:
+    def condition_tokens(self, conditions: dict[str, Tensor]) -> list[Tensor]:
+        """The token groups ``(B, L_g, hidden)`` of the conditions, in ``condition_shapes`` order."""
         missing = set(self.condition_shapes) - set(conditions)
         if missing:
             raise KeyError(f"DiffusionTransformer: condition groups {sorted(missing)} not given")
-        groups = [
+        return [
             self.condition_norm(self.condition_in[k](conditions[k]) + self.condition_pos[k])
             for k in self.condition_shapes
         ]
+
+    def encode_conditions(self, conditions: dict[str, Tensor]) -> list[tuple[Tensor, Tensor]]:
+        """Every block's cross-attention keys and values of its condition group, for :meth:`forward`'s
+        ``condition_kv``: the conditions stay fixed over a whole sampling run, so they are encoded once."""
+        groups = self.condition_tokens(conditions)
+        return [block.cross_attn.context_kv(groups[i % len(groups)]) for i, block in enumerate(self.blocks)]
+
+    def forward(
+        self,
+        sample: Tensor,
+        timestep: Tensor,
+        conditions: dict[str, Tensor] | None = None,
+        condition_kv: list[tuple[Tensor, Tensor]] | None = None,
+    ) -> Tensor:
+        """Noise prediction from the conditions, or from their :meth:`encode_conditions` (``B_c`` rows,
+        each shared by ``B / B_c`` consecutive samples, e.g. SVDD's candidates)."""
+        groups = self.condition_tokens(conditions) if condition_kv is None else None
         t_token = self.time_embed(self.time_proj(timestep).to(sample.dtype)).unsqueeze(1)
         x = torch.cat([t_token, self.sample_in(sample)], dim=1) + self.sample_pos
         for i, block in enumerate(self.blocks):
-            x = block(x, groups[i % len(groups)])
+            group = None if groups is None else groups[i % len(groups)]
+            x = block(x, group, None if condition_kv is None else condition_kv[i])
         return self.out(self.out_norm(x[:, 1:]))
 
 
@@ -177,13 +217,30 @@ class ConditionalDiffusion(nn.Module):
         return (err * valid).sum(dim=-1) / valid.sum(dim=-1).clamp_min(1.0)
 
     def denoiser(self, conditions: dict[str, Tensor], repeats: int = 1) -> Denoiser:
-        """``denoiser(x_nTD, t_n)`` for ``n = B * repeats`` sequences (conditions repeated per candidate)."""
-        if repeats > 1:
-            conditions = {k: c.repeat_interleave(repeats, dim=0) for k, c in conditions.items()}
+        """``denoiser(x_nTD, t_n)`` for ``n = B * repeats`` sequences (sequence ``b * repeats + m`` is
+        conditioned on row ``b``, as the SVDD sampler lays out its candidates).
+
+        The conditions' tokens and every layer's cross-attention keys and values are computed here,
+        once for the B distinct rows, and reused by every call: neither the K denoising steps nor the
+        candidates recompute them.
+        """
+        if repeats < 1:
+            raise ValueError(f"denoiser: repeats must be >= 1, got {repeats}")
+        condition_kv = self.net.encode_conditions(conditions)
+        B = next(iter(conditions.values())).shape[0]
 
         def denoise(x: Tensor, t: Tensor) -> Tensor:
             t = torch.as_tensor(t, device=x.device)
-            return self.net(x, t.expand(x.shape[0]) if t.ndim == 0 else t, conditions)
+            t = t.expand(x.shape[0]) if t.ndim == 0 else t
+            if repeats > 1 and x.shape[0] == B * repeats:
+                # Identical candidates (SVDD's first step starts them all from the same x_K) need one pass.
+                x_br, t_br = x.reshape(B, repeats, *x.shape[1:]), t.reshape(B, repeats)
+                if torch.equal(x_br, x_br[:, :1].expand_as(x_br)) and torch.equal(
+                    t_br, t_br[:, :1].expand_as(t_br)
+                ):
+                    out = self.net(x_br[:, 0], t_br[:, 0], condition_kv=condition_kv)
+                    return out.repeat_interleave(repeats, dim=0)
+            return self.net(x, t, condition_kv=condition_kv)
 
         return denoise
 

@@ -170,6 +170,8 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         self.scene_mesh = None  # trimesh.Trimesh of the static scene, marker frame (see set_scene_mesh)
         self.last_plan: EgoAVFlowPlan | None = None
         self._kinematics = None
+        self._view_rewards: list[Any] = []  # VisibilityReward per batch element, kept across replans
+        self._view_rewards_config = None
         self.reset()
 
     # ------------------------------------------------------------------ LeRobot interface
@@ -181,7 +183,8 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in OBSERVATION_KEYS}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
         self._tsdf: list[Any] = []
-        self._ik_warm_start: list[np.ndarray | None] = []
+        self._tsdf_mesh: list[tuple[int, Any] | None] = []  # (frames fused, mesh) last extracted
+        self._ik_warm_start: list[tuple[np.ndarray, np.ndarray] | None] = []
 
     def update(self) -> None:
         """Update the EMA weights; ``lerobot-train`` calls this after every optimizer step."""
@@ -294,7 +297,14 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         if self.scene_mesh is not None:
             return self.scene_mesh
         if index < len(self._tsdf) and self._tsdf[index].num_frames > 0:
-            return self._tsdf[index].extract_mesh()
+            # Extract once per fused frame count: unchanged TSDF, same mesh object, BVH kept by the reward.
+            while len(self._tsdf_mesh) <= index:
+                self._tsdf_mesh.append(None)
+            frames = self._tsdf[index].num_frames
+            cached = self._tsdf_mesh[index]
+            if cached is None or cached[0] != frames:
+                self._tsdf_mesh[index] = cached = (frames, self._tsdf[index].extract_mesh())
+            return cached[1]
         return None
 
     @property
@@ -406,12 +416,16 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             sigma_safe=cfg.reward_sigma_safe,
             margin_px=cfg.reward_margin_px,
         )
-        rewards = []
-        for b in range(len(query_points_btn3)):
-            reward = VisibilityReward(self.camera, reward_config)
+        # One VisibilityReward per batch element, kept across replans: it keeps the scene's BVH while the
+        # same unchanged mesh is passed, so only the robot's (one small build) is redone per replan.
+        if self._view_rewards_config != reward_config:
+            self._view_rewards, self._view_rewards_config = [], reward_config
+        while len(self._view_rewards) < len(query_points_btn3):
+            self._view_rewards.append(VisibilityReward(self.camera, reward_config))
+        rewards = self._view_rewards[: len(query_points_btn3)]
+        for b, reward in enumerate(rewards):
             vertices, faces = self._robot_mesh(gripper_bt10[b], b)
             reward.prepare(query_points_btn3[b], gripper_bt10[b], vertices, faces, self.current_scene_mesh(b))
-            rewards.append(reward)
 
         def score(camera_bmt9: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
             per_batch = [reward(camera_mt9) for reward, camera_mt9 in zip(rewards, camera_bmt9, strict=True)]
@@ -435,15 +449,20 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             else robot.T_marker_base
         )
         T_marker_tool, command = gripper_pose10_to_transform(gripper_t10)
+        T_base_tool = invert_transform(T_marker_base) @ T_marker_tool
         while len(self._ik_warm_start) <= index:
             self._ik_warm_start.append(None)
         warm = self._ik_warm_start[index]
-        ik = self._kinematics.inverse(
-            invert_transform(T_marker_base) @ T_marker_tool,
-            q_init_bd=None if warm is None else np.repeat(warm[None], len(gripper_t10), axis=0),
-        )
-        # The next replan starts H steps later, near the pose planned for that step.
-        self._ik_warm_start[index] = ik.q[min(self.config.n_action_steps, len(ik.q)) - 1]
+        q_init = None
+        if warm is not None:
+            # Each goal starts from the previous replan's solution for the goal nearest to it: the same
+            # future time shifted by the executed steps in a control loop (or the same goal when the
+            # plan is unchanged), so round one of the solve usually converges from the warm start alone.
+            previous_pos_t3, previous_q_td = warm
+            gap = np.linalg.norm(T_base_tool[:, None, :3, 3] - previous_pos_t3[None], axis=-1)
+            q_init = previous_q_td[np.argmin(gap, axis=1)]
+        ik = self._kinematics.inverse(T_base_tool, q_init_bd=q_init)
+        self._ik_warm_start[index] = (T_base_tool[:, :3, 3], ik.q)
         fingers = robot.finger_position(command) if robot.gripper_range is not None else None
         return self._kinematics.posed_vertices(ik.q, T_marker_base, fingers), self._kinematics.faces
 

@@ -1,0 +1,559 @@
+"""``egoavflow-viz``: a rerun recording of one simulated episode and a PNG snapshot of one replan.
+
+The recording (rerun's file sink, offline; open it with ``rerun FILE.rrd``) shows, on the ``step``
+timeline, in MuJoCo's world frame (z up):
+
+* ``world/scene``: the table, board and fixtures; ``world/bodies/*``: the WidowX, the Z1 and the
+  object, posed at every step;
+* ``world/camera``: the D435 (pinhole frustum, and its ray-cast image when rendered);
+* ``world/flow/observed``: the tracked query points (green: indicator 1, red: 0) and their trails;
+* ``world/los``: the lines of sight from the camera to the true query points, green when visible,
+  red when blocked or outside the image (the paper's method figure);
+* ``world/plan/*``, logged at each replan: the predicted 3D flow (f), the predicted gripper path
+  (pi_r), the chosen camera trajectory with frusta, and the SVDD candidates at every denoising step
+  (``candidates/k{k}``) as paths and frusta coloured by reward (viridis, low to high);
+* ``metrics/*``: visible fraction, R_vis per step, the chosen plan's reward terms.
+
+The snapshot (matplotlib 3D) shows one replan the same way: scene and robots, the final SVDD
+candidates' frusta coloured by reward, the chosen trajectory, the predicted flow, and the lines of
+sight from the best and the worst candidate at one horizon step to the predicted query points,
+coloured by the visibility the reward computes (the paper's viewpoints B and A).
+
+Also home of :func:`static_scene_mesh`, the simulation's true static scene as a mesh in the marker
+frame, which the benchmark gives the SVDD reward as M^e.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import trimesh
+
+from lerobot_egoavflow.geometry.camera import PinholeCamera
+from lerobot_egoavflow.geometry.pose_vector import camera_pose9_to_transform
+from lerobot_egoavflow.geometry.se3 import transform_points
+
+GREEN = (60, 200, 70)
+RED = (230, 50, 40)
+GOLD = (250, 200, 40)
+
+
+# ---------------------------------------------------------------------------------------------- meshes
+def geom_mesh(model: mujoco.MjModel, g: int, sections: int = 20) -> trimesh.Trimesh | None:
+    """The primitive of MuJoCo geom ``g`` as a mesh in the geom's own frame (None for unsupported types)."""
+    kind, size = model.geom_type[g], model.geom_size[g]
+    G = mujoco.mjtGeom
+    if kind == G.mjGEOM_BOX:
+        return trimesh.creation.box(extents=2.0 * size)
+    if kind == G.mjGEOM_CYLINDER:
+        return trimesh.creation.cylinder(radius=size[0], height=2.0 * size[1], sections=sections)
+    if kind == G.mjGEOM_SPHERE:
+        return trimesh.creation.icosphere(subdivisions=3, radius=size[0])
+    if kind == G.mjGEOM_CAPSULE:
+        return trimesh.creation.capsule(height=2.0 * size[1], radius=size[0], count=[sections, sections // 2])
+    if kind == G.mjGEOM_ELLIPSOID:
+        mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+        mesh.apply_scale(size)
+        return mesh
+    return None
+
+
+def _geom_local_transform(model: mujoco.MjModel, g: int) -> np.ndarray:
+    """``T_body_geom`` from the model (geom_pos, geom_quat)."""
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, model.geom_quat[g])
+    T = np.eye(4)
+    T[:3, :3] = R.reshape(3, 3)
+    T[:3, 3] = model.geom_pos[g]
+    return T
+
+
+def geoms_in_groups(model: mujoco.MjModel, groups: tuple[int, ...]) -> list[int]:
+    return [g for g in range(model.ngeom) if int(model.geom_group[g]) in groups]
+
+
+def world_mesh(model: mujoco.MjModel, data: mujoco.MjData, geoms: list[int]) -> trimesh.Trimesh:
+    """The listed geoms posed as in ``data`` (after a kinematics pass), one mesh in the world frame."""
+    parts = []
+    for g in geoms:
+        mesh = geom_mesh(model, g)
+        if mesh is None:
+            continue
+        T = np.eye(4)
+        T[:3, :3] = data.geom_xmat[g].reshape(3, 3)
+        T[:3, 3] = data.geom_xpos[g]
+        mesh.apply_transform(T)
+        parts.append(mesh)
+    return trimesh.util.concatenate(parts) if parts else trimesh.Trimesh()
+
+
+def static_scene_mesh(env) -> trimesh.Trimesh:
+    """The env's static scene (table, board, fixtures: geom group ``GROUP_SCENE``) in the marker frame."""
+    from lerobot_egoavflow.sim.scene import GROUP_SCENE, T_MARKER_WORLD
+
+    model = env.scene.model
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    mesh = world_mesh(model, data, geoms_in_groups(model, (GROUP_SCENE,)))
+    mesh.apply_transform(T_MARKER_WORLD)
+    return mesh
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+def frustum_segments(T_world_cam: np.ndarray, camera: PinholeCamera, depth: float = 0.06) -> np.ndarray:
+    """The 8 edges of a camera frustum of ``depth`` metres, ``(8, 2, 3)`` world points."""
+    w, h = camera.width, camera.height
+    corners_px = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
+    corners_cam = np.stack(
+        [
+            (corners_px[:, 0] - camera.cx) / camera.fx * depth,
+            (corners_px[:, 1] - camera.cy) / camera.fy * depth,
+            np.full(4, depth),
+        ],
+        axis=1,
+    )
+    c = transform_points(T_world_cam, corners_cam)
+    o = T_world_cam[:3, 3]
+    return np.array([[o, c[i]] for i in range(4)] + [[c[i], c[(i + 1) % 4]] for i in range(4)])
+
+
+def reward_colours(rewards: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """Viridis colours ``(n, 3)`` uint8 for rewards, low (purple) to high (yellow)."""
+    from matplotlib import colormaps
+
+    r = np.asarray(rewards, dtype=np.float64)
+    lo = float(np.min(r)) if lo is None else lo
+    hi = float(np.max(r)) if hi is None else hi
+    x = (r - lo) / (hi - lo) if hi > lo else np.full_like(r, 0.5)
+    return (colormaps["viridis"](np.clip(x, 0.0, 1.0))[:, :3] * 255).astype(np.uint8)
+
+
+def plan_in_world(plan, b: int = 0) -> dict[str, np.ndarray]:
+    """A plan's trajectories in the world frame: camera poses, gripper path, flow, candidates."""
+    from lerobot_egoavflow.sim.scene import T_WORLD_MARKER
+
+    out = {
+        "T_world_cam_t44": T_WORLD_MARKER @ camera_pose9_to_transform(plan.viewpoints[b].double().numpy()),
+        "gripper_t3": transform_points(T_WORLD_MARKER, plan.actions[b, :, :3].double().numpy()),
+        "flow_tn3": transform_points(T_WORLD_MARKER, plan.future_flow[b, :, :, :3].double().numpy()),
+    }
+    if plan.candidates is not None:
+        cand = plan.candidates[:, b].double().numpy()  # (K, M, T, 9)
+        out["T_world_cand_kmt44"] = T_WORLD_MARKER @ camera_pose9_to_transform(cand)
+        out["cand_rewards_km"] = plan.candidate_rewards[:, b].double().numpy()
+        out["chosen_k"] = plan.chosen[:, b].numpy()
+    return out
+
+
+def planned_visibility(
+    policy, plan, scene_mesh: trimesh.Trimesh, poses_marker_mt9: np.ndarray, b: int = 0
+) -> np.ndarray:
+    """r^vis (M, T, N) of camera trajectories against the predicted query points and the scene mesh
+    (no robot mesh), computed by the policy's reward code (:class:`VisibilityReward`)."""
+    from lerobot_egoavflow.visibility_reward import RewardConfig, VisibilityReward
+
+    reward = VisibilityReward(policy.camera, RewardConfig(margin_px=policy.config.reward_margin_px))
+    reward.prepare(
+        plan.future_flow[b, :, :, :3].double().numpy(),
+        plan.actions[b, :, :10].double().numpy(),
+        None,
+        None,
+        scene_mesh,
+    )
+    return reward.visibility(camera_pose9_to_transform(poses_marker_mt9))
+
+
+# ---------------------------------------------------------------------------------------------- rerun
+class EpisodeRecorder:
+    """An ``on_step`` callback for :meth:`PolicyRunner.run_episode` that logs to a rerun recording."""
+
+    def __init__(self, env, policy, path: Path, frustum_depth: float = 0.06):
+        import rerun as rr
+
+        from lerobot_egoavflow.sim.scene import GROUP_SCENE
+
+        self.rr = rr
+        self.env, self.policy = env, policy
+        self.rec = rr.RecordingStream("egoavflow_viz")
+        self.rec.save(str(path))
+        self.frustum_depth = frustum_depth
+        self.camera = env.camera
+        self.trail: list[np.ndarray] = []
+        self.snapshots: list[dict] = []  # per replan: the state it was planned from (for the PNG)
+        self._prev: dict | None = None
+        m = env.scene.model
+        rec = self.rec
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        data = mujoco.MjData(m)
+        mujoco.mj_kinematics(m, data)
+        for g in geoms_in_groups(m, (GROUP_SCENE,)):
+            self._log_mesh(f"world/scene/geom_{g}", g, world=data)
+        # Moving bodies: meshes once in the body frame, a transform per step.
+        self.bodies = sorted(
+            {
+                int(m.geom_bodyid[g])
+                for g in range(m.ngeom)
+                if int(m.geom_group[g]) != GROUP_SCENE and int(m.geom_bodyid[g]) != 0
+            }
+        )
+        for body in self.bodies:
+            for g in [g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == body]:
+                self._log_mesh(f"{self._body_path(body)}/geom_{g}", g)
+        rec.log(
+            "world/camera/pinhole",
+            rr.Pinhole(
+                focal_length=[self.camera.fx, self.camera.fy],
+                principal_point=[self.camera.cx, self.camera.cy],
+                width=self.camera.width,
+                height=self.camera.height,
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=0.1,
+            ),
+            static=True,
+        )
+
+    def _body_path(self, body: int) -> str:
+        name = self.env.scene.model.body(body).name or f"body_{body}"
+        return "world/bodies/" + name.replace("/", "_")
+
+    def _log_mesh(self, path: str, g: int, world: mujoco.MjData | None = None) -> None:
+        m = self.env.scene.model
+        mesh = geom_mesh(m, g)
+        if mesh is None:
+            return
+        if world is not None:
+            T = np.eye(4)
+            T[:3, :3] = world.geom_xmat[g].reshape(3, 3)
+            T[:3, 3] = world.geom_xpos[g]
+        else:
+            T = _geom_local_transform(m, g)
+        mesh.apply_transform(T)
+        rgba = (np.clip(m.geom_rgba[g], 0, 1) * 255).astype(np.uint8)
+        self.rec.log(
+            path,
+            self.rr.Mesh3D(
+                vertex_positions=mesh.vertices,
+                triangle_indices=mesh.faces,
+                vertex_normals=mesh.vertex_normals,
+                albedo_factor=rgba,
+            ),
+            static=True,
+        )
+
+    def __call__(self, t: int, obs: dict, info: dict, plan, replanned: bool) -> None:
+        rr, rec, env = self.rr, self.rec, self.env
+        from lerobot_egoavflow.sim.scene import T_WORLD_MARKER
+
+        if replanned and self._prev is not None:
+            self.snapshots.append({**self._prev, "plan": plan})
+            self._log_plan(plan)
+        rec.set_time("step", sequence=t)
+        d = env.scene.data
+        for body in self.bodies:
+            rec.log(
+                self._body_path(body),
+                rr.Transform3D(translation=d.xpos[body], mat3x3=d.xmat[body].reshape(3, 3)),
+            )
+        T_world_cam = env.T_world_cam()
+        rec.log("world/camera", rr.Transform3D(translation=T_world_cam[:3, 3], mat3x3=T_world_cam[:3, :3]))
+        if "pixels" in obs:
+            rec.log("world/camera/pinhole/image", rr.Image(obs["pixels"]["ego"]))
+        flow = np.asarray(obs["flow"], dtype=np.float64)
+        observed = transform_points(T_WORLD_MARKER, flow[:, :3])
+        self.trail.append(observed)
+        colours = np.where(flow[:, 3:4] > 0.5, GREEN, RED).astype(np.uint8)
+        rec.log("world/flow/observed", rr.Points3D(observed, colors=colours, radii=0.006))
+        if len(self.trail) > 1:
+            rec.log(
+                "world/flow/observed_trail",
+                rr.LineStrips3D(np.stack(self.trail, axis=1), radii=0.002, colors=(90, 200, 90)),
+            )
+        true_points = env.task_spec.points_world(env.object_pose_world())
+        visible = np.asarray(info["visible"], dtype=bool)
+        rec.log(
+            "world/los",
+            rr.LineStrips3D(
+                [[T_world_cam[:3, 3], p] for p in true_points],
+                colors=np.where(visible[:, None], GREEN, RED).astype(np.uint8),
+                radii=0.0015,
+            ),
+        )
+        rec.log("metrics/visible_fraction", rr.Scalars(float(info["visible_fraction"])))
+        rec.log("metrics/r_vis", rr.Scalars(float(info["r_vis"])))
+        self._prev = {"t": t, "qpos": d.qpos.copy(), "info": dict(info), "T_world_cam": T_world_cam}
+
+    def _log_plan(self, plan) -> None:
+        rr, rec = self.rr, self.rec
+        w = plan_in_world(plan)
+        rec.log(
+            "world/plan/flow",
+            rr.LineStrips3D(np.transpose(w["flow_tn3"], (1, 0, 2)), radii=0.003, colors=(40, 140, 255)),
+        )
+        rec.log("world/plan/gripper", rr.LineStrips3D([w["gripper_t3"]], radii=0.003, colors=(240, 120, 30)))
+        T_cam = w["T_world_cam_t44"]
+        rec.log("world/plan/chosen/path", rr.LineStrips3D([T_cam[:, :3, 3]], radii=0.004, colors=GOLD))
+        frusta = np.concatenate([frustum_segments(T, self.camera, self.frustum_depth) for T in T_cam[::4]])
+        rec.log("world/plan/chosen/frusta", rr.LineStrips3D(frusta, radii=0.0015, colors=GOLD))
+        if "T_world_cand_kmt44" in w:
+            T_kmt, r_km = w["T_world_cand_kmt44"], w["cand_rewards_km"]
+            lo, hi = float(r_km.min()), float(r_km.max())
+            j = min(self.policy.config.n_action_steps, T_kmt.shape[2]) - 1
+            for k in range(T_kmt.shape[0]):
+                colours = reward_colours(r_km[k], lo, hi)
+                rec.log(
+                    f"world/plan/candidates/k{k}/paths",
+                    rr.LineStrips3D(T_kmt[k, :, :, :3, 3], radii=0.0015, colors=colours),
+                )
+                segs = np.stack(
+                    [frustum_segments(T, self.camera, self.frustum_depth) for T in T_kmt[k, :, j]]
+                )
+                rec.log(
+                    f"world/plan/candidates/k{k}/frusta",
+                    rr.LineStrips3D(
+                        segs.reshape(-1, 2, 3), radii=0.001, colors=np.repeat(colours, 8, axis=0)
+                    ),
+                )
+        for name, value in plan.reward_terms.items():
+            rec.log(f"metrics/plan_{name}", rr.Scalars(float(value[0])))
+        if plan.reward is not None:
+            rec.log("metrics/plan_reward", rr.Scalars(float(plan.reward[0])))
+
+    def close(self) -> None:
+        self.rec.flush()
+
+
+# ---------------------------------------------------------------------------------------------- snapshot
+def plot_replan(env, policy, snapshot: dict, path: Path, horizon_step: int | None = None) -> dict:
+    """The PNG of one replan (see the module docstring); returns the numbers drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+
+    from lerobot_egoavflow.sim.scene import GROUP_SCENE
+
+    plan = snapshot["plan"]
+    m = env.scene.model
+    data = mujoco.MjData(m)
+    data.qpos[:] = snapshot["qpos"]
+    mujoco.mj_kinematics(m, data)
+    w = plan_in_world(plan)
+    T = w["T_world_cam_t44"].shape[0]
+    j = min(policy.config.n_action_steps, T) - 1 if horizon_step is None else int(horizon_step)
+    scene_marker = static_scene_mesh(env)
+
+    fig = plt.figure(figsize=(12, 7.5))
+    ax = fig.add_axes((0.0, 0.0, 0.78, 0.95), projection="3d")
+    scene_geoms = geoms_in_groups(m, (GROUP_SCENE,))
+    moving = [g for g in range(m.ngeom) if int(m.geom_group[g]) != GROUP_SCENE]
+    for geoms, alpha in ((scene_geoms, 0.18), (moving, 0.55)):
+        for g in geoms:
+            mesh = geom_mesh(m, g, sections=12)
+            if mesh is None:
+                continue
+            Tg = np.eye(4)
+            Tg[:3, :3] = data.geom_xmat[g].reshape(3, 3)
+            Tg[:3, 3] = data.geom_xpos[g]
+            mesh.apply_transform(Tg)
+            if g == env.scene.table_geom:
+                continue  # the table top is drawn as the floor of the axes
+            ax.add_collection3d(
+                Poly3DCollection(
+                    mesh.vertices[mesh.faces], facecolor=m.geom_rgba[g, :3], edgecolor="none", alpha=alpha
+                )
+            )
+    info = {"t": snapshot["t"], "horizon_step": j}
+    if "T_world_cand_kmt44" in w:
+        # The denoising step where the candidates differ most (the last ones often coincide).
+        r_km = w["cand_rewards_km"]
+        k = int(np.argmax(r_km.max(axis=1) - r_km.min(axis=1)))
+        r_final = r_km[k]
+        T_final = w["T_world_cand_kmt44"][k]  # (M, T, 4, 4)
+        colours = reward_colours(r_final) / 255.0
+        for mi in range(len(r_final)):
+            ax.add_collection3d(
+                Line3DCollection(
+                    frustum_segments(T_final[mi, j], policy.camera), colors=[colours[mi]], linewidths=1.2
+                )
+            )
+            ax.plot(*T_final[mi, :, :3, 3].T, color=colours[mi], lw=0.8, alpha=0.8)
+        sm = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(r_final.min(), r_final.max()))
+        cax = fig.add_axes((0.82, 0.25, 0.02, 0.5))
+        fig.colorbar(
+            sm, cax=cax, label=f"SVDD candidate reward (x0-hat at denoising step {k + 1} of {len(r_km)})"
+        )
+        # Lines of sight from the best (B) and the worst (A) final candidate at step j.
+        poses = plan.candidates[k, 0].double().numpy()
+        vis = planned_visibility(policy, plan, scene_marker, poses)  # (M, T, N)
+        best, worst = int(np.argmax(r_final)), int(np.argmin(r_final))
+        for label, mi, ls in (("B (best)", best, "-"), ("A (worst)", worst, ":")):
+            c = T_final[mi, j, :3, 3]
+            for q, v in zip(w["flow_tn3"][j], vis[mi, j], strict=True):
+                ax.plot(*np.stack([c, q]).T, color="#92D050" if v else "#E82A27", lw=1.3, ls=ls)
+            ax.text(*c, f" {label}", fontsize=8)
+        info.update(
+            denoising_step=k,
+            best_reward=float(r_final[best]),
+            worst_reward=float(r_final[worst]),
+            best_visible=int(vis[best, j].sum()),
+            worst_visible=int(vis[worst, j].sum()),
+        )
+    else:
+        vis = planned_visibility(policy, plan, scene_marker, plan.viewpoints[0].double().numpy()[None])
+        c = w["T_world_cam_t44"][j, :3, 3]
+        for q, v in zip(w["flow_tn3"][j], vis[0, j], strict=True):
+            ax.plot(*np.stack([c, q]).T, color="#92D050" if v else "#E82A27", lw=1.3)
+    # Chosen trajectory, predicted flow and gripper path, current camera and observed points.
+    T_cam = w["T_world_cam_t44"]
+    ax.plot(*T_cam[:, :3, 3].T, color="#FBD35A", lw=3.0, label="chosen camera trajectory")
+    ax.add_collection3d(
+        Line3DCollection(frustum_segments(T_cam[j], policy.camera), colors="#C99A00", linewidths=2.0)
+    )
+    for n in range(w["flow_tn3"].shape[1]):
+        ax.plot(
+            *w["flow_tn3"][:, n].T, color="#2878FF", lw=1.5, label="predicted 3D flow" if n == 0 else None
+        )
+    ax.plot(*w["gripper_t3"].T, color="#F07820", lw=1.5, ls="--", label="predicted gripper path")
+    T_now = snapshot["T_world_cam"]
+    ax.add_collection3d(Line3DCollection(frustum_segments(T_now, env.camera), colors="k", linewidths=1.5))
+    true_points = env.task_spec.points_world(_object_pose(env, data))
+    seen = np.asarray(snapshot["info"]["visible"], dtype=bool)
+    for q, v in zip(true_points, seen, strict=True):
+        ax.plot(*np.stack([T_now[:3, 3], q]).T, color="#92D050" if v else "#E82A27", lw=0.8, alpha=0.6)
+    ax.scatter(
+        *true_points.T,
+        color=["#2CA02C" if v else "#D62728" for v in seen],
+        s=18,
+        depthshade=False,
+        label="query points now (green: visible)",
+    )
+    # The task area: both fixtures, the camera now and the query points (a wild plan may leave it).
+    keep = np.concatenate([true_points, T_now[:3, 3][None], env.scene.wx.T_world_base[:3, 3][None]])
+    lo, hi = keep.min(0) - 0.15, keep.max(0) + 0.15
+    centre, half = (lo + hi) / 2, float(np.max(hi - lo)) / 2
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_zlim(0.0, 0.8 * half)
+    ax.set_box_aspect((1, 1, 0.4))
+    ax.view_init(elev=28, azim=-62)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend(loc="upper left", fontsize=8)
+    title = (
+        f"EgoAVFlow replan at step {snapshot['t']} ({plan.view_sampling}), task '{env.task}': "
+        f"lines of sight at horizon step {j + 1} (green visible, red blocked / outside the image)"
+    )
+    fig.suptitle(title, fontsize=10)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return info
+
+
+def _object_pose(env, data: mujoco.MjData) -> np.ndarray:
+    return env.scene.object_pose(env._obj, data)
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+@dataclass
+class VizResult:
+    rrd: Path
+    png: Path | None
+    record: dict  # the episode's benchmark record
+    snapshot: dict | None  # what the PNG shows
+
+
+def record_episode(
+    runner,
+    out_rrd: Path,
+    seed: int = 0,
+    method: str = "egoavflow",
+    fixed_view: int | None = None,
+    png: Path | None = None,
+    replan_index: int = 1,
+) -> VizResult:
+    """Run one episode with ``runner`` (a :class:`~lerobot_egoavflow.benchmark.PolicyRunner`), log it to
+    ``out_rrd`` and, with ``png``, draw replan number ``replan_index`` (0 = the first; clipped)."""
+    out_rrd.parent.mkdir(parents=True, exist_ok=True)
+    recorder = EpisodeRecorder(runner.env, runner.policy, out_rrd)
+    record = runner.run_episode(seed, method, fixed_view, on_step=recorder)
+    recorder.close()
+    shown = None
+    if png is not None and recorder.snapshots:
+        snap = recorder.snapshots[min(replan_index, len(recorder.snapshots) - 1)]
+        png.parent.mkdir(parents=True, exist_ok=True)
+        shown = plot_replan(runner.env, runner.policy, snap, png)
+    return VizResult(out_rrd, png if shown is not None else None, record, shown)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="egoavflow-viz", description=__doc__.split("\n\n")[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--policy-path", type=Path, help="a pretrained_model folder (lerobot-train checkpoint)")
+    src.add_argument("--results", type=Path, help="an egoavflow-benchmark folder: use its policy for --task")
+    p.add_argument("--task", default="spray", choices=["spray", "doll", "toilet_paper", "towel"])
+    p.add_argument(
+        "--method", default="egoavflow", choices=["egoavflow", "hvi"], help="view sampling: svdd / prior"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episode-length", type=int, default=80)
+    p.add_argument("--out", type=Path, default=Path("outputs/viz/episode.rrd"), help="the rerun recording")
+    p.add_argument("--png", type=Path, default=None, help="also write a snapshot of one replan here")
+    p.add_argument("--replan", type=int, default=1, help="which replan the PNG shows (0 = the first)")
+    p.add_argument(
+        "--no-images", action="store_true", help="do not render the camera images into the recording"
+    )
+    p.add_argument("--device", default="cpu")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from lerobot_egoavflow.benchmark import PolicyRunner
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+
+    policy_path = args.policy_path
+    if args.results is not None:
+        policy_path = args.results / args.task / "train" / "checkpoints" / "last" / "pretrained_model"
+    if not (policy_path / "config.json").is_file():
+        print(
+            f"egoavflow-viz: {policy_path} is not a pretrained_model folder (no config.json)", file=sys.stderr
+        )
+        return 2
+    env = EgoAVFlowEnv(args.task, pixels=not args.no_images, episode_length=args.episode_length)
+    runner = PolicyRunner(policy_path, env, device=args.device)
+    result = record_episode(runner, args.out, args.seed, args.method, png=args.png, replan_index=args.replan)
+    rec = result.record
+    print(
+        f"{args.task} seed {args.seed} ({args.method}): success {rec['success']}, failure {rec['failure']}, "
+        f"mean R_vis {rec['r_vis_mean']:.3f}, {len(rec['replans'])} replans -> {result.rrd}"
+        + (f", {result.png}" if result.png else "")
+    )
+    print(f"open it with: rerun {result.rrd}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = [
+    "EpisodeRecorder",
+    "VizResult",
+    "frustum_segments",
+    "geom_mesh",
+    "main",
+    "plan_in_world",
+    "planned_visibility",
+    "plot_replan",
+    "record_episode",
+    "reward_colours",
+    "static_scene_mesh",
+    "world_mesh",
+]

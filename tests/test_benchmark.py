@@ -1,0 +1,269 @@
+"""egoavflow-benchmark: the coverage metrics against brute force, the statistics against known answers,
+and ``--quick`` end to end (every output file, well formed, consistent with the raw records), resumed."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import matplotlib.image
+import numpy as np
+import pytest
+import torch
+
+from lerobot_egoavflow import benchmark
+from lerobot_egoavflow.benchmark import (
+    FAILURE_CATEGORIES,
+    METHODS,
+    mean_and_se,
+    success_ratio,
+    summarize_method,
+)
+from lerobot_egoavflow.coverage import (
+    CoverageConfig,
+    CoverageResult,
+    best_view_curves,
+    coverage,
+    fixed_views_visibility,
+    ring_views,
+    views_by_coverage,
+    visible_share,
+)
+
+TASK = "spray"
+
+
+@pytest.fixture(autouse=True)
+def _single_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+# ---------------------------------------------------------------------------------------------- coverage
+def _brute_force_coverage(visible_vtn: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    V, T, N = visible_vtn.shape
+    k = np.zeros((V, T))
+    c = np.zeros(V)
+    for v in range(V):
+        hits = 0
+        for t in range(T):
+            seen = 0
+            for n in range(N):
+                seen += bool(visible_vtn[v, t, n])
+            k[v, t] = seen / N
+            hits += 10 * seen >= round(10 * threshold * N)  # integer test: no rounding issues
+        c[v] = hits / T
+    return k, c
+
+
+def test_coverage_matches_brute_force_on_random_visibility():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        V, T, N = rng.integers(1, 7), rng.integers(1, 30), rng.integers(1, 11)
+        vis = rng.random((V, T, N)) < rng.random()
+        k_ref, c_ref = _brute_force_coverage(vis, 0.7)
+        np.testing.assert_allclose(visible_share(vis), k_ref)
+        np.testing.assert_allclose(coverage(visible_share(vis), 0.7), c_ref)
+
+
+def test_coverage_threshold_is_inclusive_and_views_sort_by_coverage():
+    # 7 of 10 points is exactly the paper's 0.7 (7 / 10 is 0.7000000000000001 or 0.69999... in floats)
+    vis = np.zeros((3, 4, 10), dtype=bool)
+    vis[0, :, :7] = True  # always 0.7: C = 1
+    vis[1, :2, :] = True  # full, then nothing: C = 0.5
+    vis[2, :, :6] = True  # always 0.6: C = 0
+    c = coverage(visible_share(vis))
+    np.testing.assert_allclose(c, [1.0, 0.5, 0.0])
+    assert views_by_coverage(c).tolist() == [0, 1, 2]
+    best, k_best, k_step_best, step_best_view = best_view_curves(visible_share(vis), c)
+    assert best == 0
+    np.testing.assert_allclose(k_best, 0.7)
+    np.testing.assert_allclose(k_step_best, [1.0, 1.0, 0.7, 0.7])
+    assert step_best_view.tolist() == [1, 1, 0, 0]
+    with pytest.raises(ValueError, match="views, steps, points"):
+        visible_share(np.zeros((3, 4)))
+
+
+def test_ring_views_look_at_the_task_centre():
+    cfg = CoverageConfig(views="ring", n_azimuth=5, heights=(0.1, 0.4))
+    centre = np.array([0.1, -0.2, 0.0])
+    views = ring_views(centre, cfg)
+    assert views.shape == (10, 4, 4)
+    target = np.array([0.1, -0.2, cfg.look_at_height])
+    for T in views:
+        to_target = target - T[:3, 3]
+        np.testing.assert_allclose(T[:3, 2], to_target / np.linalg.norm(to_target), atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(T[:2, 3] - centre[:2]), cfg.radius)
+        assert T[2, 1] < 0  # image down points down
+    with pytest.raises(ValueError, match="views must be"):
+        CoverageConfig(views="tripod")
+
+
+# ---------------------------------------------------------------------------------------------- statistics
+def test_success_ratio_in_the_papers_style():
+    assert success_ratio({"egoavflow": 20, "hvi": 10, "fixed": 5}) == pytest.approx(2.0)
+    assert success_ratio({"egoavflow": 18, "hvi": 10, "fixed": 11}) == pytest.approx(18 / 11)
+    assert success_ratio({"egoavflow": 3, "hvi": 0, "fixed": 0}) == math.inf
+    assert success_ratio({"egoavflow": 0, "hvi": 0}) is None
+    assert success_ratio({"hvi": 4}) is None
+    assert benchmark._fmt_ratio(2.0) == "×2.0" and benchmark._fmt_ratio(None) == "n/a"
+
+
+def test_mean_and_standard_error():
+    mean, se = mean_and_se([0.2, 0.4, 0.6, 0.8])
+    assert mean == pytest.approx(0.5)
+    assert se == pytest.approx(np.std([0.2, 0.4, 0.6, 0.8], ddof=1) / 2.0)
+    assert mean_and_se([0.3]) == (0.3, 0.0)
+
+
+def _record(seed, success, failure, r_vis, replans=()):
+    return {
+        "seed": seed,
+        "success": success,
+        "failure": failure,
+        "r_vis_mean": r_vis,
+        "min_visible_fraction": 0.5,
+        "camera_unreachable_share": 0.0,
+        "wall_s": 2.0,
+        "replans": list(replans),
+    }
+
+
+def test_summarize_method_counts_and_averages():
+    svdd_plan = {
+        "terms": {"vis": 1.0},
+        "reward": 1.2,
+        "candidate_reward_max": [0.5, 1.2],
+        "candidate_reward_min": [0.1, 1.2],
+        "realised_r_vis": 0.8,
+        "flow_error_m": 0.02,
+    }
+    records = [
+        _record(0, True, "none", 0.9, [svdd_plan]),
+        _record(1, False, "out_of_view", 0.5, [svdd_plan]),
+        _record(2, False, "grasp_failure", 0.4),
+    ]
+    s = summarize_method(records)
+    assert (s["episodes"], s["successes"]) == (3, 1)
+    assert s["failures"] == {"grasp_failure": 1, "out_of_view": 1, "object_pose_failure": 0}
+    assert s["r_vis_mean"] == pytest.approx(0.6)
+    assert s["svdd"]["candidate_reward_spread"] == pytest.approx(0.4)
+    assert s["svdd"]["predicted_r_vis"] == pytest.approx(1.0)
+    assert s["replans"] == 2 and s["realised_r_vis_per_replan"] == pytest.approx(0.8)
+    assert s["wall_s"] == pytest.approx(6.0)
+
+
+# ---------------------------------------------------------------------------------------------- --quick
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "results"
+    assert benchmark.main(["--quick", "--out", str(out)]) == 0
+    return out
+
+
+def _png_ok(path):
+    image = matplotlib.image.imread(path)
+    assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100, path
+    assert image[..., :3].std() > 0.02, f"{path} is blank"
+
+
+def test_quick_benchmark_writes_every_output(quick_run):
+    out = quick_run
+    results = json.loads((out / "results.json").read_text())
+    assert results["schema_version"] == benchmark.SCHEMA_VERSION
+    assert results["config"]["quick"] is True and results["config"]["tasks"] == [TASK]
+    assert results["command"].startswith("egoavflow-benchmark --quick")
+    for name in ("results.md", "r_vis.png", "failures.png", f"{TASK}/coverage.png", f"{TASK}/coverage.npz"):
+        assert (out / name).is_file(), name
+    for name in ("r_vis.png", "failures.png", f"{TASK}/coverage.png"):
+        _png_ok(out / name)
+
+    task = results["tasks"][TASK]
+    assert set(task["methods"]) == set(METHODS)
+    n = results["config"]["n_episodes"]
+    for m, s in task["methods"].items():
+        records = benchmark.read_records(out / TASK / "eval" / f"{m}.jsonl")
+        assert [r["seed"] for r in records] == list(range(n))
+        assert s["episodes"] == n and 0 <= s["successes"] <= n
+        assert s["successes"] + sum(s["failures"].values()) == n
+        assert 0.0 <= s["r_vis_mean"] <= 1.0 and s["r_vis_se"] >= 0.0
+        assert s["r_vis_mean"] == pytest.approx(np.mean([r["r_vis_mean"] for r in records]))
+        for r in records:
+            assert r["failure"] in (*FAILURE_CATEGORIES, "none")
+            assert r["success"] == (r["failure"] == "none")
+            assert 1 <= r["steps"] <= results["config"]["episode_length"]
+            assert len(r["visible_fraction"]) == r["steps"]
+            assert r["min_visible_fraction"] == pytest.approx(min(r["visible_fraction"]), abs=1e-3)
+            assert r["replans"] and r["replans"][0]["t"] == 0
+            assert sum(rp["executed_steps"] for rp in r["replans"]) == r["steps"]
+            if m == "egoavflow":
+                rp = r["replans"][0]
+                assert set(rp["terms"]) == {"vis", "close", "margin", "safe"}
+                assert len(rp["final_candidate_rewards"]) == 10 and len(rp["candidate_reward_max"]) == 10
+            if m == "fixed":
+                assert r["fixed_view"] == task["best_fixed_view"]["view"]
+    successes = {m: s["successes"] for m, s in task["methods"].items()}
+    assert task["ratio_to_second_best"] == success_ratio(successes)
+
+    md = (out / "results.md").read_text()
+    assert results["command"] in md
+    assert "| Method | Spray |" in md
+    for m in METHODS:
+        s = task["methods"][m]
+        assert f"{s['successes']}/{s['episodes']}" in md
+        assert f"{s['r_vis_mean']:.3f} ± {s['r_vis_se']:.3f}" in md
+    assert "ratio to second best" in md and "Grasping failure" in md and "Out-of-viewpoint" in md
+
+
+def test_quick_coverage_is_consistent_with_the_raw_visibility(quick_run):
+    results = json.loads((quick_run / "results.json").read_text())
+    summary = results["tasks"][TASK]["coverage"]
+    raw = CoverageResult.load(quick_run / TASK / "coverage.npz")
+    counted = (
+        raw.visible_vtn[..., : raw.n_object_points] if summary["points"] == "object" else raw.visible_vtn
+    )
+    k_ref, c_ref = _brute_force_coverage(counted, summary["threshold"])
+    c = np.asarray(summary["coverage"])
+    assert c.shape == (summary["n_views"],) and np.all((c >= 0) & (c <= 1))
+    np.testing.assert_allclose(c, c_ref)
+    assert summary["n_steps"] == k_ref.shape[1] and summary["n_points"] == counted.shape[2]
+    assert summary["best_fixed_view_coverage"] == pytest.approx(c_ref.max())
+    assert summary["per_step_best_coverage"] == pytest.approx(
+        np.mean(k_ref.max(axis=0) >= summary["threshold"])
+    )
+    assert summary["views_full_throughout"] == int(np.all(k_ref >= 1.0, axis=1).sum())
+
+
+def test_fixed_view_visibility_is_the_envs_own_for_its_camera():
+    """From the env's current camera pose, the fixed-view test sees what the env's indicator sees."""
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+
+    env = EgoAVFlowEnv(TASK, pixels=False)
+    for seed in range(3):
+        env.reset(seed=seed)
+        points = env.task_spec.points_world(env.object_pose_world())
+        ours = fixed_views_visibility(env, env.T_world_cam()[None], points)[0]
+        assert ours.tolist() == env.visibility(points, env.T_world_cam()).tolist()
+
+
+def test_quick_benchmark_resumes_and_refuses_other_settings(quick_run):
+    out = quick_run
+    eval_dir = out / TASK / "eval"
+    kept = (eval_dir / "egoavflow.jsonl").read_bytes()
+    hvi = eval_dir / "hvi.jsonl"
+    original = benchmark.read_records(hvi)
+    hvi.write_text('{"task": "spray", "method": "hvi", "se')  # a line torn by a crash
+    state = json.loads((out / TASK / "state.json").read_text())
+    assert {"demos", "dataset", "train", "coverage", "fixed_view"} <= set(state)
+
+    assert benchmark.main(["--quick", "--out", str(out)]) == 0
+    assert (eval_dir / "egoavflow.jsonl").read_bytes() == kept  # finished episodes are not redone
+    redone = benchmark.read_records(hvi)
+    assert [r["seed"] for r in redone] == [r["seed"] for r in original]
+    assert redone[0]["r_vis_mean"] == pytest.approx(original[0]["r_vis_mean"])  # seeded: the same episode
+    assert json.loads((out / TASK / "state.json").read_text()) == state
+
+    with pytest.raises(ValueError, match=r"config\.json.*train_steps"):
+        benchmark.main(["--quick", "--out", str(out), "--steps", "3"])

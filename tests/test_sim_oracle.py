@@ -1,0 +1,53 @@
+"""The scripted oracle solves the tasks with its planned camera; a fixed camera loses the object.
+
+Few seeds here (the 50-seed rates are measured by ``benchmarks/bench_sim.py``).
+"""
+
+import pytest
+import torch
+
+from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+from lerobot_egoavflow.sim.oracle import ScriptedOracle, best_fixed_view, plan_waypoints, run_episode
+from lerobot_egoavflow.sim.tasks import TASK_NAMES
+
+torch.set_num_threads(1)
+SEEDS = (1000, 1001, 1002)
+
+
+@pytest.fixture(scope="module", params=TASK_NAMES)
+def env(request):
+    e = EgoAVFlowEnv(request.param, pixels=False, image_size=(60, 80), render_size=(60, 80))
+    yield e
+    e.close()
+
+
+def test_oracle_with_its_planned_camera_succeeds(env):
+    oracle = ScriptedOracle(env, "oracle")
+    results = [run_episode(env, oracle, s) for s in SEEDS]
+    assert sum(r.success for r in results) >= len(SEEDS) - 1, [(r.seed, r.failure) for r in results]
+    for r in results:
+        if r.success:
+            assert r.failure == "none" and r.min_visible_fraction >= env.params.min_visible_fraction
+
+
+def test_oracle_plan_places_the_object_at_the_goal_kinematically(env):
+    """Rolled out without physics, the plan ends with the object resting at the goal slot."""
+    oracle = ScriptedOracle(env, "oracle")
+    env.reset(seed=SEEDS[0])
+    oracle.reset()
+    _, T_obj = oracle.planned_states()[-1]
+    T_obj = T_obj.copy()
+    T_obj[2, 3] = env.task_spec.goal_slot.T_world_slot[2, 3]
+    assert env.task_spec.object_at_goal(T_obj)
+    assert len(plan_waypoints(env.task_spec, env.object_pose_world())) >= 8
+
+
+def test_best_fixed_camera_loses_sight_where_the_oracle_camera_does_not():
+    e = EgoAVFlowEnv("spray", pixels=False, image_size=(60, 80), render_size=(60, 80))
+    view, score = best_fixed_view(e, calibration_seeds=[2000, 2001])
+    assert score[view] == score.max()
+    fixed = ScriptedOracle(e, view)
+    results = [run_episode(e, fixed, s) for s in SEEDS]
+    assert any(r.failure == "out_of_view" for r in results)
+    # The same gripper plan is executed: the failure is visibility, not manipulation.
+    assert all(r.failure in ("out_of_view", "none") for r in results)
