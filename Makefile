@@ -30,7 +30,8 @@ $(VENV)/.complete:
 # Point the venv at this checkout (editable, no dependency resolution: seconds).
 venv: $(VENV)/.complete
 	@$(MAKE) --no-print-directory ffmpeg
-	@"$(PY)" -m pip install -q --no-deps --no-build-isolation -e . >/dev/null
+	@"$(PY)" -m pip install -q --no-deps --no-build-isolation -e . >"$(VENV)/editable-install.log" 2>&1 \
+	  || { cat "$(VENV)/editable-install.log"; exit 1; }
 
 ffmpeg:
 	@if ! ldconfig -p 2>/dev/null | grep -q 'libavutil\.so'; then \

@@ -533,3 +533,31 @@ def test_cached_condition_denoiser_matches_the_plain_network():
         torch.testing.assert_close(
             model.denoiser(conditions)(x[:2], t[::M]), model.net(x[:2], t[::M], conditions)
         )
+
+
+def test_svdd_replans_reuse_the_scene_bvh_and_warm_start_ik(dataset_root):
+    pytest.importorskip("lerobot_egoavflow.visibility_reward")
+    import trimesh
+
+    policy, pre, _, dataset = dataset_policy(dataset_root, num_candidates=3, num_inference_steps=2)
+    policy.eval()
+    policy.set_scene_mesh(trimesh.creation.box([0.4, 0.4, 0.02]))
+    batch = pre(torch.utils.data.default_collate([dataset[i] for i in (5, 60)]))
+    policy.predict_action_chunk(dict(batch), generator=torch.Generator().manual_seed(0))
+    scenes = [reward._scene for reward in policy._view_rewards]
+    assert len(scenes) == 2 and all(scene is not None for scene in scenes)
+    first_solutions = [q.copy() for _, q in policy._ik_warm_start]
+    starts = []
+    original = policy._kinematics.inverse
+
+    def spy(goals, q_init_bd=None, **kwargs):
+        starts.append(q_init_bd)
+        return original(goals, q_init_bd=q_init_bd, **kwargs)
+
+    policy._kinematics.inverse = spy
+    policy.predict_action_chunk(dict(batch), generator=torch.Generator().manual_seed(0))
+    assert [reward._scene for reward in policy._view_rewards] == scenes  # same objects: not rebuilt
+    # The same plan again: every goal starts from its own previous solution.
+    assert len(starts) == 2
+    for q_init, q_first in zip(starts, first_solutions, strict=True):
+        np.testing.assert_array_equal(q_init, q_first)

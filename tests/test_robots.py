@@ -314,3 +314,32 @@ def test_ik_config_tolerances_are_honoured():
     ok = result.converged
     assert ok.mean() > 0.9
     assert np.all(result.position_error[ok] <= 1e-5) and np.all(result.rotation_error[ok] <= 1e-4)
+
+
+def test_fk_and_ik_run_single_threaded_and_restore_the_setting():
+    from lerobot_egoavflow.robots.kinematics import torch_threads
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        seen = []
+        with torch_threads(1):
+            seen.append(torch.get_num_threads())
+        assert seen == [1] and torch.get_num_threads() == 2
+        with torch_threads(None):
+            assert torch.get_num_threads() == 2
+        kin = RobotKinematics(WIDOWX_250S)
+        q, T_goal = kin.reachable_random_poses(4, np.random.default_rng(3))
+        original = kin.chain.forward_kinematics_tensor
+
+        def spy(*args, **kwargs):
+            seen.append(torch.get_num_threads())
+            return original(*args, **kwargs)
+
+        kin.chain.forward_kinematics_tensor = spy
+        kin.forward(q)
+        assert seen[1:] == [1] and torch.get_num_threads() == 2
+        assert kin.inverse(T_goal, q_init_bd=q).converged.all()
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

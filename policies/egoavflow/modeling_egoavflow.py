@@ -171,7 +171,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         self.last_plan: EgoAVFlowPlan | None = None
         self._kinematics = None
         self._view_rewards: list[Any] = []  # VisibilityReward per batch element, kept across replans
-        self._view_rewards_config = None
+        self._view_rewards_config = None  # (RewardConfig, PinholeCamera) they were made with
         self.reset()
 
     # ------------------------------------------------------------------ LeRobot interface
@@ -418,10 +418,11 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         )
         # One VisibilityReward per batch element, kept across replans: it keeps the scene's BVH while the
         # same unchanged mesh is passed, so only the robot's (one small build) is redone per replan.
-        if self._view_rewards_config != reward_config:
-            self._view_rewards, self._view_rewards_config = [], reward_config
+        camera = self.camera
+        if self._view_rewards_config != (reward_config, camera):
+            self._view_rewards, self._view_rewards_config = [], (reward_config, camera)
         while len(self._view_rewards) < len(query_points_btn3):
-            self._view_rewards.append(VisibilityReward(self.camera, reward_config))
+            self._view_rewards.append(VisibilityReward(camera, reward_config))
         rewards = self._view_rewards[: len(query_points_btn3)]
         for b, reward in enumerate(rewards):
             vertices, faces = self._robot_mesh(gripper_bt10[b], b)
