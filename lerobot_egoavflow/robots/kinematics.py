@@ -68,8 +68,8 @@ def torch_threads(num_threads: int | None) -> Iterator[None]:
     """Run the block with ``num_threads`` torch intra-op threads (None: leave the setting alone).
 
     FK and IK tensors are tiny (a few hundred 4x4 matrices): a second thread only adds
-    synchronisation, and on a loaded 2-core machine it waits for the other core (IK of 24 poses
-    measured 8 ms with one thread, 200-600 ms with two). The previous setting is restored after.
+    synchronisation, and on a loaded 2-core machine it waits for the other core (warm-started IK of
+    24 poses: 11-15 ms with one thread, 63-255 ms with two). The previous setting is restored after.
     """
     previous = torch.get_num_threads()
     if num_threads is None or num_threads == previous:

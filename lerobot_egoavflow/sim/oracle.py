@@ -244,7 +244,6 @@ class ScriptedOracle:
         k = env.task_spec.n_object_points
         margin = self.camera_cfg.image_margin_px * env.camera.width / 640.0
         mask = geomgroup_mask(exclude=(GROUP_Z1,))
-        threshold = env.params.min_visible_fraction
         mujoco.mj_copyData(d, sc.model, sc.data)
         states = self.planned_states() if states is None else states
         out = np.zeros((len(states), len(lib.q_z1), 2))
@@ -256,8 +255,7 @@ class ScriptedOracle:
             points = env.task_spec.points_world(T_obj)
             p_cam = np.einsum("vij,nj->vni", T_cam_world[:, :3, :3], points) + T_cam_world[:, None, :3, 3]
             in_view = env.camera.sees(p_cam, margin)  # (V, N)
-            # Views that cannot reach the threshold even unobstructed count as seeing nothing.
-            for v in np.flatnonzero(in_view[:, :k].mean(axis=1) >= threshold):
+            for v in np.flatnonzero(in_view.any(axis=1)):
                 los = segment_visible(
                     sc.model,
                     d,
