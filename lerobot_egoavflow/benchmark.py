@@ -63,6 +63,7 @@ class BenchmarkConfig:
     preset: str = "default"  # policy size preset: "default" (paper size) or "small" (CPU)
     hidden_dim: int | None = None  # override of the preset's transformer width
     num_heads: int | None = None  # override of the preset's attention heads
+    relative_actions: bool = False  # pi_r / pi_v predict offsets from the current pose (paper: absolute)
     train_steps: int = 30_000  # lerobot-train steps
     batch_size: int = 128  # lerobot-train batch size (public code: 128)
     num_workers: int = 4  # lerobot-train data loader workers
@@ -172,9 +173,11 @@ def check_config(out: Path, config: BenchmarkConfig) -> None:
         saved = json.loads(path.read_text())
         # Evaluation sizes may grow on resume (more episodes, more tasks); everything else must match.
         growable = {"n_episodes", "tasks", "methods", "device", "num_workers"}
-        diff = [k for k in current if k not in growable and saved.get(k) != current[k]]
+        defaults = BenchmarkConfig().to_dict()  # a setting added since the folder was made has its default
+        saved = {**defaults, **saved}
+        diff = [k for k in current if k not in growable and saved[k] != current[k]]
         if diff:
-            details = ", ".join(f"{k}: saved {saved.get(k)!r}, now {current[k]!r}" for k in diff)
+            details = ", ".join(f"{k}: saved {saved[k]!r}, now {current[k]!r}" for k in diff)
             raise ValueError(
                 f"{path}: this results folder was made with other settings ({details}); "
                 "rerun with the same arguments to resume, pass --fresh to start over, or choose another --out"
@@ -296,6 +299,8 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
             cmd.append(f"--policy.hidden_dim={config.hidden_dim}")
         if config.num_heads is not None:
             cmd.append(f"--policy.num_heads={config.num_heads}")
+        if config.relative_actions:
+            cmd.append("--policy.relative_actions=true")
         _run_logged(cmd, log)
     if _last_step(train_dir) < steps:
         raise RuntimeError(f"{log}: lerobot-train stopped at step {_last_step(train_dir)} of {steps}")
@@ -537,8 +542,9 @@ def stage_eval(
 
     path = task_dir / "eval" / f"{method}.jsonl"
     path.parent.mkdir(exist_ok=True)
-    records = [r for r in read_records(path) if r["seed"] in config.eval_seeds]
-    _rewrite_jsonl(path, records)  # drops a torn last line
+    stored = read_records(path)
+    _rewrite_jsonl(path, stored)  # drops a line torn by a crash; episodes of other seeds are kept
+    records = [r for r in stored if r["seed"] in config.eval_seeds]
     done = {r["seed"] for r in records}
     todo = [s for s in config.eval_seeds if s not in done]
     for seed in tqdm(todo, desc=f"{runner.env.task} {METHOD_LABELS[method]}", leave=False):
@@ -912,6 +918,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=["default", "small"], help=f"policy size (default {d.preset})")
     p.add_argument("--hidden-dim", type=int, help="override the preset's transformer width")
     p.add_argument("--num-heads", type=int, help="override the preset's attention heads")
+    p.add_argument(
+        "--relative-actions",
+        action="store_true",
+        default=None,
+        help="train pi_r / pi_v on offsets from the current pose (the paper: absolute poses)",
+    )
     p.add_argument("--steps", type=int, help=f"training steps (default {d.train_steps})")
     p.add_argument("--batch-size", type=int, help=f"training batch size (default {d.batch_size})")
     p.add_argument("--num-workers", type=int, help=f"data loader workers (default {d.num_workers})")
@@ -939,6 +951,7 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         "preset": args.preset,
         "hidden_dim": args.hidden_dim,
         "num_heads": args.num_heads,
+        "relative_actions": args.relative_actions,
         "train_steps": args.steps,
         "batch_size": args.batch_size,
         "num_workers": args.num_workers,

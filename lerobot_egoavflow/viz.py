@@ -250,6 +250,7 @@ class EpisodeRecorder:
         from lerobot_egoavflow.sim.scene import T_WORLD_MARKER
 
         if replanned and self._prev is not None:
+            # Still on the previous step's time: the plan was made from that step's observation.
             self.snapshots.append({**self._prev, "plan": plan})
             self._log_plan(plan)
         rec.set_time("step", sequence=t)
@@ -328,16 +329,44 @@ class EpisodeRecorder:
 
 
 # ---------------------------------------------------------------------------------------------- snapshot
+class _Box:
+    """The drawn region of a 3D axes; matplotlib does not clip 3D lines, so they are clipped here."""
+
+    def __init__(self, lo_3: np.ndarray, hi_3: np.ndarray):
+        self.lo, self.hi = lo_3, hi_3
+
+    def inside(self, p_n3: np.ndarray) -> np.ndarray:
+        return np.all((p_n3 >= self.lo) & (p_n3 <= self.hi), axis=-1)
+
+    def line(self, ax, p_n3: np.ndarray, **kw) -> None:
+        """A polyline broken where it leaves the box."""
+        p = np.where(self.inside(p_n3)[:, None], p_n3, np.nan)
+        ax.plot(*p.T, **kw)
+
+    def segments(self, ax, segs_s23: np.ndarray, **kw) -> None:
+        """Line segments, those with an end outside the box left out."""
+        from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+        keep = self.inside(segs_s23).all(axis=1)
+        if keep.any():
+            ax.add_collection3d(Line3DCollection(segs_s23[keep], **kw))
+
+
+def _los_segments(c_3: np.ndarray, q_n3: np.ndarray) -> np.ndarray:
+    return np.stack([np.broadcast_to(c_3, q_n3.shape), q_n3], axis=1)
+
+
 def plot_replan(env, policy, snapshot: dict, path: Path, horizon_step: int | None = None) -> dict:
     """The PNG of one replan (see the module docstring); returns the numbers drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     from lerobot_egoavflow.sim.scene import GROUP_SCENE
 
+    green, red = "#92D050", "#E82A27"  # the paper's lines of sight
     plan = snapshot["plan"]
     m = env.scene.model
     data = mujoco.MjData(m)
@@ -347,85 +376,100 @@ def plot_replan(env, policy, snapshot: dict, path: Path, horizon_step: int | Non
     T = w["T_world_cam_t44"].shape[0]
     j = min(policy.config.n_action_steps, T) - 1 if horizon_step is None else int(horizon_step)
     scene_marker = static_scene_mesh(env)
+    T_now = snapshot["T_world_cam"]
+    true_points = env.task_spec.points_world(_object_pose(env, data))
+    seen = np.asarray(snapshot["info"]["visible"], dtype=bool)
+
+    # The task area: the fixtures, both arms' bases and the camera now (a wild plan may leave it).
+    scene_geoms = [
+        g for g in geoms_in_groups(m, (GROUP_SCENE,)) if g not in (env.scene.table_geom, env.scene.board_geom)
+    ]
+    fixtures = world_mesh(m, data, scene_geoms)
+    keep = np.concatenate(
+        [
+            fixtures.bounds,
+            T_now[:3, 3][None],
+            env.scene.wx.T_world_base[:3, 3][None],
+            env.scene.z1.T_world_base[:3, 3][None],
+        ]
+    )
+    lo, hi = keep.min(0) - 0.1, keep.max(0) + 0.1
+    centre, half = (lo + hi) / 2, float(np.max(hi - lo)) / 2
+    box = _Box(
+        np.array([centre[0] - half, centre[1] - half, 0.0]),
+        np.array([centre[0] + half, centre[1] + half, 0.8 * half]),
+    )
 
     fig = plt.figure(figsize=(12, 7.5))
     ax = fig.add_axes((0.0, 0.0, 0.78, 0.95), projection="3d")
-    scene_geoms = geoms_in_groups(m, (GROUP_SCENE,))
     moving = [g for g in range(m.ngeom) if int(m.geom_group[g]) != GROUP_SCENE]
     for geoms, alpha in ((scene_geoms, 0.18), (moving, 0.55)):
         for g in geoms:
-            mesh = geom_mesh(m, g, sections=12)
-            if mesh is None:
-                continue
-            Tg = np.eye(4)
-            Tg[:3, :3] = data.geom_xmat[g].reshape(3, 3)
-            Tg[:3, 3] = data.geom_xpos[g]
-            mesh.apply_transform(Tg)
-            if g == env.scene.table_geom:
-                continue  # the table top is drawn as the floor of the axes
-            ax.add_collection3d(
-                Poly3DCollection(
-                    mesh.vertices[mesh.faces], facecolor=m.geom_rgba[g, :3], edgecolor="none", alpha=alpha
+            mesh = world_mesh(m, data, [g])
+            if len(mesh.faces):
+                polys = Poly3DCollection(
+                    mesh.vertices[mesh.faces], facecolor=m.geom_rgba[g, :3], edgecolor="none"
                 )
-            )
+                polys.set_alpha(alpha)
+                ax.add_collection3d(polys)
     info = {"t": snapshot["t"], "horizon_step": j}
     if "T_world_cand_kmt44" in w:
         # The denoising step where the candidates differ most (the last ones often coincide).
         r_km = w["cand_rewards_km"]
         k = int(np.argmax(r_km.max(axis=1) - r_km.min(axis=1)))
-        r_final = r_km[k]
-        T_final = w["T_world_cand_kmt44"][k]  # (M, T, 4, 4)
-        colours = reward_colours(r_final) / 255.0
-        for mi in range(len(r_final)):
-            ax.add_collection3d(
-                Line3DCollection(
-                    frustum_segments(T_final[mi, j], policy.camera), colors=[colours[mi]], linewidths=1.2
-                )
+        rewards = r_km[k]
+        T_cand = w["T_world_cand_kmt44"][k]  # (M, T, 4, 4)
+        colours = reward_colours(rewards) / 255.0
+        for mi in range(len(rewards)):
+            box.segments(
+                ax, frustum_segments(T_cand[mi, j], policy.camera), colors=[colours[mi]], linewidths=1.2
             )
-            ax.plot(*T_final[mi, :, :3, 3].T, color=colours[mi], lw=0.8, alpha=0.8)
-        sm = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(r_final.min(), r_final.max()))
+            box.line(ax, T_cand[mi, :, :3, 3], color=colours[mi], lw=0.8, alpha=0.8)
+        sm = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(rewards.min(), rewards.max()))
         cax = fig.add_axes((0.82, 0.25, 0.02, 0.5))
         fig.colorbar(
             sm, cax=cax, label=f"SVDD candidate reward (x0-hat at denoising step {k + 1} of {len(r_km)})"
         )
-        # Lines of sight from the best (B) and the worst (A) final candidate at step j.
-        poses = plan.candidates[k, 0].double().numpy()
-        vis = planned_visibility(policy, plan, scene_marker, poses)  # (M, T, N)
-        best, worst = int(np.argmax(r_final)), int(np.argmin(r_final))
+        # Lines of sight from the best (B) and the worst (A) candidate at step j to the predicted points.
+        vis = planned_visibility(
+            policy, plan, scene_marker, plan.candidates[k, 0].double().numpy()
+        )  # (M, T, N)
+        best, worst = int(np.argmax(rewards)), int(np.argmin(rewards))
         for label, mi, ls in (("B (best)", best, "-"), ("A (worst)", worst, ":")):
-            c = T_final[mi, j, :3, 3]
-            for q, v in zip(w["flow_tn3"][j], vis[mi, j], strict=True):
-                ax.plot(*np.stack([c, q]).T, color="#92D050" if v else "#E82A27", lw=1.3, ls=ls)
-            ax.text(*c, f" {label}", fontsize=8)
+            c = T_cand[mi, j, :3, 3]
+            segs = _los_segments(c, w["flow_tn3"][j])
+            colors = [green if v else red for v in vis[mi, j]]
+            box.segments(ax, segs, colors=colors, linewidths=1.3, linestyles=ls)
+            if box.inside(c):
+                ax.text(*c, f" {label}", fontsize=8)
         info.update(
             denoising_step=k,
-            best_reward=float(r_final[best]),
-            worst_reward=float(r_final[worst]),
+            best_reward=float(rewards[best]),
+            worst_reward=float(rewards[worst]),
             best_visible=int(vis[best, j].sum()),
             worst_visible=int(vis[worst, j].sum()),
         )
     else:
         vis = planned_visibility(policy, plan, scene_marker, plan.viewpoints[0].double().numpy()[None])
-        c = w["T_world_cam_t44"][j, :3, 3]
-        for q, v in zip(w["flow_tn3"][j], vis[0, j], strict=True):
-            ax.plot(*np.stack([c, q]).T, color="#92D050" if v else "#E82A27", lw=1.3)
-    # Chosen trajectory, predicted flow and gripper path, current camera and observed points.
+        segs = _los_segments(w["T_world_cam_t44"][j, :3, 3], w["flow_tn3"][j])
+        box.segments(ax, segs, colors=[green if v else red for v in vis[0, j]], linewidths=1.3)
+    # The chosen trajectory, the predicted flow and gripper path; the camera and the query points now.
     T_cam = w["T_world_cam_t44"]
-    ax.plot(*T_cam[:, :3, 3].T, color="#FBD35A", lw=3.0, label="chosen camera trajectory")
-    ax.add_collection3d(
-        Line3DCollection(frustum_segments(T_cam[j], policy.camera), colors="#C99A00", linewidths=2.0)
-    )
+    box.line(ax, T_cam[:, :3, 3], color="#FBD35A", lw=3.0, label="chosen camera trajectory")
+    box.segments(ax, frustum_segments(T_cam[j], policy.camera), colors="#C99A00", linewidths=2.0)
     for n in range(w["flow_tn3"].shape[1]):
-        ax.plot(
-            *w["flow_tn3"][:, n].T, color="#2878FF", lw=1.5, label="predicted 3D flow" if n == 0 else None
+        box.line(
+            ax, w["flow_tn3"][:, n], color="#2878FF", lw=1.5, label="predicted 3D flow" if n == 0 else None
         )
-    ax.plot(*w["gripper_t3"].T, color="#F07820", lw=1.5, ls="--", label="predicted gripper path")
-    T_now = snapshot["T_world_cam"]
-    ax.add_collection3d(Line3DCollection(frustum_segments(T_now, env.camera), colors="k", linewidths=1.5))
-    true_points = env.task_spec.points_world(_object_pose(env, data))
-    seen = np.asarray(snapshot["info"]["visible"], dtype=bool)
-    for q, v in zip(true_points, seen, strict=True):
-        ax.plot(*np.stack([T_now[:3, 3], q]).T, color="#92D050" if v else "#E82A27", lw=0.8, alpha=0.6)
+    box.line(ax, w["gripper_t3"], color="#F07820", lw=1.5, ls="--", label="predicted gripper path")
+    box.segments(ax, frustum_segments(T_now, env.camera), colors="k", linewidths=1.5)
+    box.segments(
+        ax,
+        _los_segments(T_now[:3, 3], true_points),
+        colors=[green if v else red for v in seen],
+        linewidths=0.8,
+        alpha=0.6,
+    )
     ax.scatter(
         *true_points.T,
         color=["#2CA02C" if v else "#D62728" for v in seen],
@@ -433,13 +477,9 @@ def plot_replan(env, policy, snapshot: dict, path: Path, horizon_step: int | Non
         depthshade=False,
         label="query points now (green: visible)",
     )
-    # The task area: both fixtures, the camera now and the query points (a wild plan may leave it).
-    keep = np.concatenate([true_points, T_now[:3, 3][None], env.scene.wx.T_world_base[:3, 3][None]])
-    lo, hi = keep.min(0) - 0.15, keep.max(0) + 0.15
-    centre, half = (lo + hi) / 2, float(np.max(hi - lo)) / 2
-    ax.set_xlim(centre[0] - half, centre[0] + half)
-    ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set_zlim(0.0, 0.8 * half)
+    ax.set_xlim(box.lo[0], box.hi[0])
+    ax.set_ylim(box.lo[1], box.hi[1])
+    ax.set_zlim(box.lo[2], box.hi[2])
     ax.set_box_aspect((1, 1, 0.4))
     ax.view_init(elev=28, azim=-62)
     ax.set_xlabel("x (m)")

@@ -4,6 +4,7 @@ recovers from them (known ground truth)."""
 import numpy as np
 import pytest
 import torch
+import trimesh
 from lerobot_egoavflow.conversion.convert import convert_episode
 from lerobot_egoavflow.conversion.hand_to_gripper import gripper_closed, gripper_frame_from_keypoints
 from lerobot_egoavflow.conversion.raw_format import read_board, read_raw_episode
@@ -66,7 +67,9 @@ def test_converter_recovers_the_ground_truth(episode):
 
 def test_cli_writes_the_raw_layout_and_resumes(tmp_path):
     argv = ["--task", "towel", "--episodes", "1", "--out", str(tmp_path), "--width", "160", "--quiet"]
-    assert main(argv) == 0
+    assert main([*argv, "--scene-mesh", str(tmp_path / "scene.ply")]) == 0
+    mesh = trimesh.load(tmp_path / "scene.ply", force="mesh")
+    assert len(mesh.faces) == 12 * (2 + 3 + 6)  # table, board, shelf (3 boxes), drawer (6 boxes)
     folder = tmp_path / episode_name("towel", 0)
     ep = read_raw_episode(folder)
     assert (

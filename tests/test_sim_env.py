@@ -171,7 +171,8 @@ def test_doing_nothing_is_a_grasp_failure_at_truncation():
     for _ in range(3):
         _, reward, terminated, truncated, info = e.step(a)
     assert truncated and not terminated
-    assert info["failure"] == "grasp_failure" and not info["is_success"] and reward == 0.0
+    assert info["failure"] == "grasp_failure" and not info["is_success"]
+    assert reward == pytest.approx(info["r_vis"]) and reward == pytest.approx(np.mean(info["visible"]))
     assert "pixels" not in e.observation_space.spaces
 
 

@@ -1,6 +1,7 @@
 """The scripted oracle solves the tasks with its planned camera; a fixed camera loses the object.
 
-Few seeds here (the 50-seed rates are measured by ``benchmarks/bench_sim.py``).
+Two seeds per task here (episodes are deterministic, so these are known answers); the 50-seed rates
+are measured by ``benchmarks/bench_sim.py --seeds 50``.
 """
 
 import pytest
@@ -11,7 +12,7 @@ from lerobot_egoavflow.sim.oracle import ScriptedOracle, best_fixed_view, plan_w
 from lerobot_egoavflow.sim.tasks import TASK_NAMES
 
 torch.set_num_threads(1)
-SEEDS = (1000, 1001, 1002)
+SEEDS = (1000, 1001)
 
 
 @pytest.fixture(scope="module", params=TASK_NAMES)
@@ -24,15 +25,15 @@ def env(request):
 def test_oracle_with_its_planned_camera_succeeds(env):
     oracle = ScriptedOracle(env, "oracle")
     results = [run_episode(env, oracle, s) for s in SEEDS]
-    assert sum(r.success for r in results) >= len(SEEDS) - 1, [(r.seed, r.failure) for r in results]
-    for r in results:
-        if r.success:
-            assert r.failure == "none" and r.min_visible_fraction >= env.params.min_visible_fraction
+    assert all(r.success for r in results), [(r.seed, r.failure, r.min_visible_fraction) for r in results]
+    assert all(
+        r.failure == "none" and r.min_visible_fraction >= env.params.min_visible_fraction for r in results
+    )
 
 
 def test_oracle_plan_places_the_object_at_the_goal_kinematically(env):
     """Rolled out without physics, the plan ends with the object resting at the goal slot."""
-    oracle = ScriptedOracle(env, "oracle")
+    oracle = ScriptedOracle(env, camera=0)  # the gripper plan only
     env.reset(seed=SEEDS[0])
     oracle.reset()
     _, T_obj = oracle.planned_states()[-1]
@@ -47,7 +48,18 @@ def test_best_fixed_camera_loses_sight_where_the_oracle_camera_does_not():
     view, score = best_fixed_view(e, calibration_seeds=[2000, 2001])
     assert score[view] == score.max()
     fixed = ScriptedOracle(e, view)
-    results = [run_episode(e, fixed, s) for s in SEEDS]
+    results = [run_episode(e, fixed, s) for s in (*SEEDS, 1002)]
     assert any(r.failure == "out_of_view" for r in results)
     # The same gripper plan is executed: the failure is visibility, not manipulation.
     assert all(r.failure in ("out_of_view", "none") for r in results)
+
+
+def test_failure_categories_follow_the_paper():
+    """Lifted and seen throughout but cut off before placing: an object pose failure; a grasp that
+    never happened: a grasp failure (the out-of-view case is the fixed camera's above)."""
+    e = EgoAVFlowEnv("spray", pixels=False, image_size=(60, 80), render_size=(60, 80), episode_length=35)
+    result = run_episode(e, ScriptedOracle(e, "oracle"), SEEDS[0])
+    assert result.steps == 35 and result.failure == "object_pose_failure" and not result.success
+    short = EgoAVFlowEnv("spray", pixels=False, image_size=(60, 80), render_size=(60, 80), episode_length=8)
+    result = run_episode(short, ScriptedOracle(short, "oracle"), SEEDS[0])
+    assert result.failure == "grasp_failure"

@@ -6,11 +6,25 @@ import pytest
 import torch
 from lerobot_egoavflow.conversion.marker_frame import BoardDetector
 
-from lerobot_egoavflow.geometry import D435_COLOR, invert_transform, make_transform, rotation_angle
+from lerobot_egoavflow.geometry import (
+    D435_COLOR,
+    invert_transform,
+    make_transform,
+    rotation_angle,
+    transform_points,
+)
 from lerobot_egoavflow.robots.config import WIDOWX_250S, Z1_D435
 from lerobot_egoavflow.robots.kinematics import RobotKinematics
 from lerobot_egoavflow.sim.camera_render import RayCastCamera, points_in_view, segment_visible
-from lerobot_egoavflow.sim.scene import T_WORLD_MARKER, Fixture, Geom, ObjectModel, SimScene
+from lerobot_egoavflow.sim.scene import (
+    T_MARKER_WORLD,
+    T_WORLD_MARKER,
+    Fixture,
+    Geom,
+    ObjectModel,
+    SimScene,
+    static_scene_mesh,
+)
 from lerobot_egoavflow.sim.tasks import TASK_NAMES, Task
 from lerobot_egoavflow.sim.viewpoints import look_at_world
 
@@ -176,3 +190,27 @@ def test_task_starts_inside_the_start_fixture_and_the_goal_test_accepts_the_goal
     )
     assert not task.object_at_goal(tilted)  # lying on its side is not placed
     assert task.points_world(T).shape == (task.n_points, 3) and task.n_points == 6
+
+
+def test_static_scene_mesh_blocks_the_rays_the_simulator_blocks():
+    """The exported environment mesh (marker frame) and MuJoCo agree on what occludes what."""
+    task = Task("spray")
+    mesh = static_scene_mesh(task.fixtures)
+    sc = SimScene(task.fixtures, (task.object.model,), robots=False)
+    mujoco.mj_forward(sc.model, sc.data)
+    rng = np.random.default_rng(0)
+    origins = rng.uniform([-0.5, -0.8, 0.05], [0.5, 0.3, 0.5], size=(200, 3))
+    targets = rng.uniform([-0.45, -0.4, 0.005], [0.5, 0.1, 0.25], size=(200, 3))
+    sim = np.array(
+        [
+            segment_visible(sc.model, sc.data, o, t[None], surface_eps=0.0)[0]
+            for o, t in zip(origins, targets, strict=True)
+        ]
+    )
+    o_m, t_m = (transform_points(T_MARKER_WORLD, x) for x in (origins, targets))
+    hits, rays, _ = mesh.ray.intersects_location(o_m, t_m - o_m, multiple_hits=False)
+    blocked = np.zeros(len(o_m), dtype=bool)
+    for p, r in zip(hits, rays, strict=True):
+        blocked[r] |= np.linalg.norm(p - o_m[r]) < np.linalg.norm(t_m[r] - o_m[r]) - 1e-6
+    assert 0 < sim.sum() < len(sim)
+    assert (sim != ~blocked).mean() < 0.02  # ties at grazing edges aside

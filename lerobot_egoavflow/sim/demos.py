@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from lerobot_egoavflow.conversion.raw_format import META_FILE, write_board, write_raw_episode
 from lerobot_egoavflow.sim.human_demos import DemoConfig, HumanDemoGenerator
-from lerobot_egoavflow.sim.tasks import TASK_NAMES
+from lerobot_egoavflow.sim.scene import SceneConfig, static_scene_mesh
+from lerobot_egoavflow.sim.tasks import TASK_NAMES, Task
 
 
 def episode_name(task: str, index: int) -> str:
@@ -78,6 +79,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=DemoConfig.image_width, help="image width (D435 4:3)")
     parser.add_argument("--rgb-format", choices=("png", "mp4"), default="png")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--scene-mesh",
+        default=None,
+        help="also write the task's static scene (marker frame) to this mesh file (.ply, .obj, .stl), "
+        "for the view sampler's --policy.scene_mesh_path",
+    )
     args = parser.parse_args(argv)
     if args.fps <= 0 or args.width < 32 or args.width % 4:
         parser.error("--fps must be positive and --width a multiple of 4, at least 32")
@@ -87,6 +94,10 @@ def main(argv: list[str] | None = None) -> int:
         folders = generate_demos(
             args.task, args.episodes, args.out, args.seed, config, args.rgb_format, not args.quiet
         )
+        if args.scene_mesh:
+            static_scene_mesh(Task(args.task).fixtures, SceneConfig(board=config.board)).export(
+                args.scene_mesh
+            )
     except (ValueError, OSError) as err:
         print(f"egoavflow-sim-demos: error: {err}", file=sys.stderr)
         return 1

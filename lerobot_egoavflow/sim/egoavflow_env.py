@@ -24,6 +24,9 @@ Grasp: when the gripper is commanded closed and the object's grasp point lies be
 fingers, a weld engages and holds the object where it is in the tool frame (the fingers close on
 its width); it releases when the gripper opens. The WidowX does not collide with task objects.
 
+Reward: this step's R_vis (the paper's visibility reward of the current view: the share of all N
+query points visible), so ``lerobot-eval``'s ``avg_sum_reward`` / episode length is the mean R_vis.
+
 Success (``info["is_success"]``): the object rests upright inside the goal fixture within the
 task's tolerance, released, AND at every step after the first action at least
 ``min_visible_fraction`` of the object's query points were visible (default 0.7: the share the
@@ -245,6 +248,7 @@ class EgoAVFlowEnv(gym.Env):
         sc.set_arm_qpos(self.z1, self._z1_target)
         sc.set_object_pose(self._obj, T_obj)
         mujoco.mj_step(sc.model, sc.data, nstep=self.params.settle_steps)
+        mujoco.mj_kinematics(sc.model, sc.data)
         self._T_obj_start = sc.object_pose(self._obj)
         self._held_points = self.task_spec.points_world(self._T_obj_start)
         obs = self._observation()
@@ -281,6 +285,7 @@ class EgoAVFlowEnv(gym.Env):
             sc.data.ctrl[self.z1.actuators] = z10 + s * (z1_q - z10)
             sc.data.ctrl[self.wx.finger_actuators] = f0 + s * (finger - f0)
             mujoco.mj_step(sc.model, sc.data, nstep=int(size))
+        mujoco.mj_kinematics(sc.model, sc.data)  # poses of the final state (mj_step leaves them one step old)
         self._wx_target, self._z1_target = wx_q, z1_q
         self._gripper_closed = closed
         self._step_count += 1
@@ -302,7 +307,6 @@ class EgoAVFlowEnv(gym.Env):
         self._achieved = at_goal and not sc.grasped(self._obj) and speed < p.rest_speed and self._ever_lifted
         terminated = self._achieved
         truncated = self._step_count >= self._max_episode_steps and not terminated
-        success = self._achieved and self._visible_ok
         info = self._info(
             obs_visible=visible,
             gripper_unreachable=wx_flag,
@@ -311,7 +315,7 @@ class EgoAVFlowEnv(gym.Env):
             camera_ik_error=z1_err,
             at_goal=at_goal,
         )
-        return obs, float(success), terminated, truncated, info
+        return obs, float(np.mean(visible)), terminated, truncated, info
 
     def _solve(
         self, arm: ArmHandle, solver: ArmIK, T_marker_link: np.ndarray, q_prev: np.ndarray

@@ -41,7 +41,7 @@ class Waypoint:
 
 @dataclass(frozen=True)
 class PlanConfig:
-    carry_step: float = 0.05  # metres per control step in free space
+    carry_step: float = 0.04  # metres per control step in free space
     lift_step: float = 0.03  # metres per control step when lifting out of / lowering into fixtures
     fine_step: float = 0.03  # metres per control step inside fixtures
     back_off: float = 0.2  # distance out of a shelf / away from a placed object, metres
@@ -87,7 +87,8 @@ def plan_waypoints(task: Task, T_world_obj: np.ndarray, cfg: PlanConfig = PlanCo
         lifted_out = outside + cfg.shelf_lift * up
         wps += [Waypoint(np.array([outside[0], outside[1], carry_z]), yg, 1.0, cfg.carry_step)]
         wps += [
-            Waypoint(lifted_out, yg, 1.0, cfg.carry_step),
+            # Down in front of the shelf, then a pause: a camera looking into the shelf sits low.
+            Waypoint(lifted_out, yg, 1.0, cfg.lift_step, hold=2),
             Waypoint(place + cfg.shelf_lift * up, yg, 1.0, cfg.fine_step),
         ]
         wps += [
@@ -244,6 +245,7 @@ class ScriptedOracle:
         k = env.task_spec.n_object_points
         margin = self.camera_cfg.image_margin_px * env.camera.width / 640.0
         mask = geomgroup_mask(exclude=(GROUP_Z1,))
+        threshold = env.params.min_visible_fraction
         mujoco.mj_copyData(d, sc.model, sc.data)
         states = self.planned_states() if states is None else states
         out = np.zeros((len(states), len(lib.q_z1), 2))
@@ -255,7 +257,8 @@ class ScriptedOracle:
             points = env.task_spec.points_world(T_obj)
             p_cam = np.einsum("vij,nj->vni", T_cam_world[:, :3, :3], points) + T_cam_world[:, None, :3, 3]
             in_view = env.camera.sees(p_cam, margin)  # (V, N)
-            for v in np.flatnonzero(in_view.any(axis=1)):
+            # Views that cannot reach the threshold even unobstructed count as seeing nothing.
+            for v in np.flatnonzero(in_view[:, :k].mean(axis=1) >= threshold):
                 los = segment_visible(
                     sc.model,
                     d,

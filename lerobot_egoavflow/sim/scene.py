@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
+import trimesh
 
 from lerobot_egoavflow.conversion.raw_format import BoardSpec
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform, matrix_to_quat_xyzw
@@ -168,6 +169,39 @@ def _robot_spec(config: RobotConfig, group: int, scene_cfg: SceneConfig) -> mujo
         act.ctrlrange = np.array(config.gripper_range)
         act.ctrllimited = 1
     return spec
+
+
+def static_scene_mesh(fixtures: tuple[Fixture, ...], config: SceneConfig | None = None) -> trimesh.Trimesh:
+    """The static scene (table, board, fixtures) as one triangle mesh in the marker frame.
+
+    The ground truth of the environment mesh ``M^e`` the view sampler ray-casts against (the paper
+    reconstructs it with nvblox); ``EgoAVFlowConfig.scene_mesh_path`` can point to it.
+    """
+    cfg = config or SceneConfig()
+    (x0, y0), (x1, y1) = cfg.table_min_xy, cfg.table_max_xy
+    w, h = cfg.board.size_m
+    margin = cfg.board.square_length / 2
+    geoms = [
+        Geom(
+            "box",
+            ((x1 - x0) / 2, (y1 - y0) / 2, cfg.table_thickness / 2),
+            ((x0 + x1) / 2, (y0 + y1) / 2, -cfg.table_thickness / 2),
+        ),
+        Geom("box", (w / 2 + margin, h / 2 + margin, 0.0005), (w / 2, -h / 2, 0.0005)),
+    ]
+    geoms += [g for fixture in fixtures for g in fixture.geoms]
+    parts = []
+    for g in geoms:
+        if g.kind != "box":
+            raise ValueError(f"static_scene_mesh: only box fixtures are supported, got a {g.kind}")
+        q = _euler_quat(g.euler)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, q)
+        T_world_geom = make_transform(R.reshape(3, 3), np.asarray(g.pos))
+        parts.append(
+            trimesh.creation.box(extents=2 * np.asarray(g.size), transform=T_MARKER_WORLD @ T_world_geom)
+        )
+    return trimesh.util.concatenate(parts)
 
 
 class ArmHandle:

@@ -51,6 +51,7 @@ class ViewpointConfig:
     distance_range: tuple[float, float] = (0.12, 0.7)  # camera-to-target distance, metres
     max_roll_deg: float = 35.0  # image roll from level (image down along gravity), degrees
     min_camera_height: float = 0.03  # metres above the table top
+    n_carry_targets: int = 5  # targets along the carry path, besides the start and goal slots
     seed: int = 0
 
 
@@ -61,14 +62,22 @@ class ViewpointLibrary:
     start_view: int  # index of the view the episodes start from
 
 
-def task_targets(task: Task, n_carry: int = 3) -> np.ndarray:
-    """Points the library's views look at: start slot, goal slot and ``n_carry`` points on the way."""
+def task_targets(task: Task, n_carry: int = 3, shelf_entry: float = 0.2) -> np.ndarray:
+    """Points the library's views look at: start slot, goal slot, ``n_carry`` points on the way and,
+    for a shelf, the spot in front of its WidowX-side opening where the object goes in or comes out."""
     start = task.start_slot.T_world_slot[:3, 3] + np.array([0.0, 0.0, 0.7 * task.object.height])
     goal = task.goal_slot.T_world_slot[:3, 3] + np.array([0.0, 0.0, 0.5 * task.object.height])
     carry = [
         (1 - s) * start + s * goal + np.array([0.0, 0.0, 0.17]) for s in np.linspace(0, 1, n_carry + 2)[1:-1]
     ]
-    return np.stack([start, goal, *carry])
+    entries = [
+        slot.T_world_slot[:3, 3]
+        - shelf_entry * slot.T_world_slot[:3, 0]
+        + np.array([0.0, 0.0, 0.6 * task.object.height])
+        for slot in (task.start_slot, task.goal_slot)
+        if slot.kind == "shelf"
+    ]
+    return np.stack([start, goal, *carry, *entries])
 
 
 def _thin(features_vf: np.ndarray, k: int) -> np.ndarray:
@@ -94,7 +103,7 @@ def _z1_touches_anything(scene: SimScene, data: mujoco.MjData) -> bool:
     return False
 
 
-_CACHE_VERSION = "1"
+_CACHE_VERSION = "3"  # bump when the library's construction changes
 
 
 def _cache_path(task_name: str, cfg: ViewpointConfig) -> Path | None:
@@ -161,7 +170,7 @@ def build_viewpoint_library(task_name: str, cfg: ViewpointConfig = ViewpointConf
     scene = SimScene(task.fixtures, (task.object.model,))
     kin = RobotKinematics(Z1_D435)
     rng = np.random.default_rng(cfg.seed)
-    targets = task_targets(task)
+    targets = task_targets(task, cfg.n_carry_targets)
     lo, hi = cfg.distance_range
     q_keep, T_keep = [], []
     for _ in range(0, cfg.n_samples, cfg.chunk):
