@@ -2,9 +2,17 @@
 
 Synthetic raw episodes (PNG colour and depth, as a RealSense recorder writes them) are generated first
 (not timed), then converted end to end with ``convert_raw_dir`` (decode, board detection, alignment,
-hand and flow, LeRobot video encoding, merge). Figures are printed as ratios to real time (30 frames/s)
-and, for ``--workers 2``, to the one-worker run measured in the same invocation. Not a test: nothing
-is asserted.
+hand and flow, LeRobot video encoding, merge) three times in the same invocation:
+
+1. ``--workers 1`` as the CLI runs it: two threads and the next episode converted while the current
+   one is encoded (prefetch). Printed against real time (30 frames/s).
+2. ``--workers 1 --threads 1 --encoder-threads 1 --no-prefetch``: one core's worth of work, stage by
+   stage (the split is only meaningful without overlap).
+3. ``--workers 2 --threads 1 --encoder-threads 1``: two such workers on two episodes at a time,
+   printed as a ratio to run 2 (scaling across episodes).
+
+Wall-clock figures depend on what else runs on the machine, so the load average and the CPU time per
+frame are printed with them. Not a test: nothing is asserted.
 
     python benchmarks/bench_conversion.py [--episodes 4] [--frames 90] [--vcodec libsvtav1] [--raw-dir DIR]
 """
@@ -23,10 +31,16 @@ os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner per video oth
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 REAL_TIME_FPS = 30.0
+STAGES = {
+    "decoding": ("decode",),
+    "board detection": ("board_detection",),
+    "unprojection (+ hand, alignment)": ("unprojection", "hand", "alignment"),
+    "encoding (LeRobot writer)": ("encoding",),
+}
 
 
-def run(raw: Path, out: Path, workers: int, vcodec: str, depth: bool) -> dict:
-    from lerobot_egoavflow.conversion.convert import convert_raw_dir
+def run(raw: Path, out: Path, workers: int, vcodec: str, depth: bool, one_thread: bool) -> dict:
+    from lerobot_egoavflow.conversion.convert import ConversionOptions, convert_raw_dir
 
     usage0 = _cpu_seconds()
     start = time.perf_counter()
@@ -34,25 +48,65 @@ def run(raw: Path, out: Path, workers: int, vcodec: str, depth: bool) -> dict:
         raw,
         "bench/egoavflow",
         out,
+        ConversionOptions(threads=1) if one_thread else None,
         workers=workers,
         depth=depth,
         progress=False,
         vcodec=vcodec,
+        encoder_threads=1 if one_thread else None,
+        prefetch=not one_thread,
         log=lambda m: None,
     )
     wall = time.perf_counter() - start
     if not report.ok:
         raise SystemExit(f"conversion failed: {report.failures}")
     cpu = _cpu_seconds() - usage0
-    if workers > 1:  # workers are children of the multiprocessing fork server: add the CPU they report
+    if workers > 1:  # workers are children of the fork server: add the CPU they report
         cpu += sum(v for k, v in report.timings_s.items() if k.endswith("_cpu"))
     return {"wall": wall, "cpu": cpu, "frames": report.frames_now, "timings": report.timings_s}
 
 
 def _cpu_seconds() -> float:
-    """User + system CPU time of this process and its finished children (the worker processes)."""
+    """User + system CPU time of this process and its finished children."""
     own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def start_workers() -> float:
+    """Start the ``--workers`` fork server (it imports LeRobot once per conversion run); seconds taken."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from lerobot_egoavflow.conversion.dataset_writer import worker_context
+
+    start = time.perf_counter()
+    with ProcessPoolExecutor(2, mp_context=worker_context()) as pool:
+        [f.result() for f in [pool.submit(os.getpid) for _ in range(2)]]
+    return time.perf_counter() - start
+
+
+def print_run(label: str, r: dict, workers: int) -> None:
+    fps = r["frames"] / r["wall"]
+    cpu_ms = 1000.0 * r["cpu"] / r["frames"]
+    print(f"\n{label}: {r['frames']} frames in {r['wall']:.1f} s = {fps:.1f} frames/s")
+    print(f"  ratio to real time ({REAL_TIME_FPS:.0f} fps): {fps / REAL_TIME_FPS:.2f}", end="")
+    print(f" ({fps / workers:.1f} frames/s per worker)" if workers > 1 else "")
+    print(
+        f"  CPU {cpu_ms:.1f} ms/frame: {2000.0 / cpu_ms:.1f} frames/s if 2 cores were ours "
+        f"(ratio {2000.0 / cpu_ms / REAL_TIME_FPS:.2f}); load average now {os.getloadavg()[0]:.1f}"
+    )
+
+
+def print_stages(r: dict) -> None:
+    t = r["timings"]
+    staged_cpu = 0.0
+    print(f"  {'stage':<34} {'wall ms/frame':>13} {'CPU ms/frame':>13}")
+    for name, keys in STAGES.items():
+        wall = sum(t.get(k, 0.0) for k in keys)
+        cpu = sum(t.get(f"{k}_cpu", 0.0) for k in keys)
+        staged_cpu += cpu
+        print(f"  {name:<34} {1000 * wall / r['frames']:>13.1f} {1000 * cpu / r['frames']:>13.1f}")
+    rest = max(0.0, r["cpu"] - staged_cpu)
+    print(f"  {'merge, checks':<34} {'':>13} {1000 * rest / r['frames']:>13.1f}")
 
 
 def main() -> None:
@@ -61,14 +115,19 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=90, help="frames per episode")
     parser.add_argument("--vcodec", default="libsvtav1", help="RGB codec (LeRobot's default is libsvtav1)")
     parser.add_argument("--depth", action="store_true", help="also encode the depth video")
+    parser.add_argument("--no-scaling", action="store_true", help="only run 1 (the CLI's default)")
     parser.add_argument(
         "--raw-dir", type=Path, default=None, help="keep (or reuse) the synthetic raw data here"
     )
     args = parser.parse_args()
     logging.disable(logging.WARNING)
 
+    import cv2
+    import datasets
+    import torch
     from lerobot_egoavflow.conversion.synthetic import write_synthetic_raw
 
+    datasets.disable_progress_bars()
     with tempfile.TemporaryDirectory() as tmp:
         raw = args.raw_dir or Path(tmp) / "raw"
         t0 = time.perf_counter()
@@ -84,36 +143,30 @@ def main() -> None:
         import lerobot.datasets.aggregate
         import lerobot.datasets.lerobot_dataset  # noqa: F401
 
-        results = {}
-        for workers in (1, 2):
-            results[workers] = r = run(raw, Path(tmp) / f"out{workers}", workers, args.vcodec, args.depth)
-            fps = r["frames"] / r["wall"]
-            cpu_ms = 1000.0 * r["cpu"] / r["frames"]
-            print(f"\n--workers {workers}: {r['frames']} frames in {r['wall']:.1f} s = {fps:.1f} frames/s")
-            print(f"  ratio to real time ({REAL_TIME_FPS:.0f} fps): {fps / REAL_TIME_FPS:.2f} (total)")
-            print(f"  per worker: {fps / workers:.1f} frames/s, ratio {fps / workers / REAL_TIME_FPS:.2f}")
-            print(
-                f"  CPU {cpu_ms:.1f} ms/frame: {2000.0 / cpu_ms:.1f} frames/s if 2 cores were ours "
-                f"(ratio {2000.0 / cpu_ms / REAL_TIME_FPS:.2f}); load average now {os.getloadavg()[0]:.1f}"
-            )
-            t = r["timings"]
-            stages = {
-                "decoding": ("decode",),
-                "board detection": ("board_detection",),
-                "unprojection (+ hand, alignment)": ("unprojection", "hand", "alignment"),
-                "encoding (LeRobot writer)": ("encoding",),
-            }
-            staged_cpu = 0.0
-            print(f"  {'stage':<34} {'wall ms/frame':>13} {'CPU ms/frame':>13}")
-            for name, keys in stages.items():
-                wall = sum(t.get(k, 0.0) for k in keys)
-                cpu = sum(t.get(f"{k}_cpu", 0.0) for k in keys)
-                staged_cpu += cpu
-                print(f"  {name:<34} {1000 * wall / r['frames']:>13.1f} {1000 * cpu / r['frames']:>13.1f}")
-            rest = max(0.0, r["cpu"] - staged_cpu)
-            print(f"  {'process start, merge, checks':<34} {'':>13} {1000 * rest / r['frames']:>13.1f}")
-        speedup = results[1]["wall"] / results[2]["wall"]
-        print(f"\n--workers 2 vs --workers 1 (same run): {speedup:.2f}x")
+        def convert(name: str, workers: int, one_thread: bool) -> dict:
+            return run(raw, Path(tmp) / name, workers, args.vcodec, args.depth, one_thread)
+
+        default = convert("default", 1, one_thread=False)
+        print_run("1. --workers 1 (2 threads, prefetch)", default, 1)
+        if args.no_scaling:
+            return
+
+        cv2.setNumThreads(1)  # as in every --workers process
+        torch.set_num_threads(1)
+        single = convert("single", 1, one_thread=True)
+        print_run("2. --workers 1 --threads 1 --encoder-threads 1 --no-prefetch", single, 1)
+        print_stages(single)
+
+        start_s = start_workers()
+        pair = convert("pair", 2, one_thread=True)
+        print_run("3. --workers 2 --threads 1 --encoder-threads 1", pair, 2)
+        scaling = single["wall"] / pair["wall"]
+        print(f"\nscaling across episodes, run 3 vs run 2 (same invocation): {scaling:.2f}x")
+        print(
+            f"  (the worker fork server, started once per conversion run, took {start_s:.1f} s more; "
+            f"with it: {single['wall'] / (pair['wall'] + start_s):.2f}x)"
+        )
+        print(f"run 1 vs run 2: {single['wall'] / default['wall']:.2f}x")
 
 
 if __name__ == "__main__":

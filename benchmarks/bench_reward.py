@@ -7,18 +7,23 @@
    ray at a time (target >= 20x faster).
 3. TSDF integration frames / s for 640x480 depth (reported; the paper runs nvblox on a GPU).
 
-Run: ``python benchmarks/bench_reward.py [--repeats 20] [--threads 1]``.
+Run: ``python benchmarks/bench_reward.py [--repeats 200] [--threads 1] [--skip-loop] [--stages]
+[--spread 0.3]``. ``--stages`` adds where the reward call's time goes, stage by stage (its module
+functions wrapped with ``time.perf_counter``); ``--spread`` scatters the candidates so that most look
+away (the throughput still counts every segment test, traced or not).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import numpy as np
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
+import lerobot_egoavflow.visibility_reward as visibility_reward
 from lerobot_egoavflow.geometry import (
     D435_COLOR,
     camera_pose9_from_transform,
@@ -28,6 +33,21 @@ from lerobot_egoavflow.geometry import (
 from lerobot_egoavflow.raycasting import occluded_query, segment_far_parameter
 from lerobot_egoavflow.scene_reconstruction import TSDFVolume
 from lerobot_egoavflow.visibility_reward import RewardConfig, VisibilityReward, perturb_camera_poses
+
+# The reward call's stages: the module-level functions it runs, in order (see --stages).
+STAGES = (
+    "_rotations_tm33",
+    "compose_rotations",
+    "_segments_in_view",
+    "_segment_lengths",
+    "_robot_rays",
+    "_scene_rays",
+    "_clear_scene_blocked",
+    "_clear_robot_blocked",
+    "_count_per_pose",
+    "r_margin",
+    "r_safe",
+)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -104,14 +124,51 @@ def best_of(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def interleaved(fns, repeats: int) -> list[float]:
-    times = [[] for _ in fns]
+def interleaved(fns, repeats: int) -> tuple[list[float], list[float]]:
+    """Median wall-clock and CPU (this thread's) seconds of each function, run in turn so that all see
+    the same machine load."""
+    wall, cpu = [[] for _ in fns], [[] for _ in fns]
     for _ in range(repeats):
-        for fn, ts in zip(fns, times, strict=True):
-            t0 = time.perf_counter()
+        for fn, w, c in zip(fns, wall, cpu, strict=True):
+            c0, t0 = time.thread_time(), time.perf_counter()
             fn()
-            ts.append(time.perf_counter() - t0)
-    return [float(np.median(ts)) for ts in times]
+            w.append(time.perf_counter() - t0)
+            c.append(time.thread_time() - c0)
+    return [float(np.median(x)) for x in wall], [float(np.median(x)) for x in cpu]
+
+
+def stage_breakdown(reward: VisibilityReward, v: np.ndarray, repeats: int) -> dict[str, float]:
+    """Median seconds per reward call of each stage (:data:`STAGES`) and of its Embree queries, by
+    wrapping the module's functions for the duration (about 1 us of overhead per wrapped call)."""
+    calls: dict[str, float] = {}
+
+    def timed(name, fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            calls[name] = calls.get(name, 0.0) + time.perf_counter() - t0
+            return out
+
+        return wrapper
+
+    names = (*STAGES, "occluded_query")
+    originals = {name: getattr(visibility_reward, name) for name in names}
+    per_call: dict[str, list[float]] = {name: [] for name in (*names, "total")}
+    try:
+        for name, fn in originals.items():
+            setattr(visibility_reward, name, timed(name, fn))
+        for _ in range(repeats):
+            calls.clear()
+            t0 = time.perf_counter()
+            reward(v)
+            calls["total"] = time.perf_counter() - t0
+            for name in per_call:
+                per_call[name].append(calls.get(name, 0.0))
+    finally:
+        for name, fn in originals.items():
+            setattr(visibility_reward, name, fn)
+    return {name: float(np.median(x)) for name, x in per_call.items()}
 
 
 def raw_rays(reward: VisibilityReward, T_all: np.ndarray):
@@ -170,10 +227,20 @@ def main():
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--skip-loop", action="store_true", help="skip the (slow) public-code-structure loop")
+    parser.add_argument("--stages", action="store_true", help="time the reward call's stages")
+    parser.add_argument(
+        "--spread",
+        type=float,
+        default=0.0,
+        help="add N(0, spread^2) to every candidate's 9-D pose (0: all segments in view, the reference "
+        "problem; 0.3: most candidates look away, their segments are dropped before Embree)",
+    )
     args = parser.parse_args()
     M, T, N, J = args.candidates, args.horizon, args.points, args.perturb
 
     scene, robot_tv3, robot_f3, robot_name, q, gripper, v = make_problem(M, T, N)
+    if args.spread > 0:
+        v = v + np.random.default_rng(1).normal(size=v.shape) * args.spread
     config = RewardConfig(n_perturb=J, num_threads=args.threads)
     reward = VisibilityReward(D435_COLOR, config)
     t_first = best_of(
@@ -198,20 +265,37 @@ def main():
         occluded_query(reward._robot.scene, *robot_rays, args.threads)
 
     # Interleaved, so that both see the same machine load; medians over the repeats.
-    t_reward, t_raw = interleaved([lambda: reward(v), raw], args.repeats)
+    (t_reward, t_raw), (c_reward, c_raw) = interleaved([lambda: reward(v), raw], args.repeats)
+    queried = reward.queried_rays
     print(
-        f"\n(1) reward call: {t_reward * 1e3:.2f} ms = {segments / t_reward / 1e6:.2f} M segments/s "
-        f"(all four terms; {vis.mean():.0%} of segments visible)"
+        f"\n(1) reward call: {t_reward * 1e3:.2f} ms = {segments / t_reward / 1e6:.2f} M segment tests/s "
+        f"over all {segments} segments (all four terms; {vis.mean():.0%} of segments visible); Embree traced "
+        f"{queried['scene']} of them on the scene BVH and {queried['robot']} on the robot BVH (the others: "
+        "out of view, shorter than surface_eps, blocked by the scene or off their step's robot box)"
     )
     print(
-        f"    raw Embree OCCLUDED on the same rays (all segments on the scene BVH, those reaching their "
-        f"step's robot box on the robot BVH): {t_raw * 1e3:.2f} ms "
+        f"    raw Embree OCCLUDED on the same rays (all {len(scene_rays[2])} segments on the scene BVH, the "
+        f"{len(robot_rays[2])} reaching their step's robot box on the robot BVH): {t_raw * 1e3:.2f} ms "
         f"= {segments / t_raw / 1e6:.2f} M segments/s"
     )
     print(
-        f"    reward / raw throughput: {t_raw / t_reward:.0%} (target >= 70 %; the reward skips the "
-        f"queries of segments already out of view or blocked)"
+        f"    reward / raw throughput: {t_raw / t_reward:.0%} wall clock, {c_raw / c_reward:.0%} CPU time "
+        f"(reward {c_reward * 1e3:.2f} ms, raw {c_raw * 1e3:.2f} ms of CPU; target >= 70 %)"
     )
+    if args.stages:
+        stages = stage_breakdown(reward, v, args.repeats)
+        inside = stages.pop("occluded_query")
+        total = stages.pop("total")
+        print("    where a reward call's time goes (medians, wrapped stage functions):")
+        for name, t in stages.items():
+            print(f"      {name:22s} {t * 1e6:7.1f} us")
+        print(
+            f"      of which Embree          {inside * 1e6:7.1f} us\n"
+            f"      rest of __call__         {(total - sum(stages.values())) * 1e6:7.1f} us "
+            f"(checks, pose arrays, R_close, the total)\n"
+            f"      call                     {total * 1e6:7.1f} us; outside Embree "
+            f"{(total - inside) * 1e6:.1f} us"
+        )
 
     if not args.skip_loop:
         t0 = time.perf_counter()

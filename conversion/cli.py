@@ -84,6 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--crf", type=int, default=None, help="RGB video quality (lower is better)")
     e.add_argument("--encoder-threads", type=int, default=None, help="video encoder threads per worker")
     e.add_argument("--threads", type=int, default=2, help="decode/detection threads per worker")
+    e.add_argument(
+        "--no-prefetch",
+        action="store_true",
+        help="one worker: do not convert the next episode while encoding the current one (half the memory)",
+    )
     e.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -128,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             crf=args.crf,
             encoder_threads=args.encoder_threads,
             private=args.private or None,
+            prefetch=not args.no_prefetch,
         )
     except (RawFormatError, ConversionError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

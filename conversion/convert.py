@@ -11,7 +11,6 @@ frame of an episode it holds (repeats) the last state and camera pose.
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -37,6 +36,8 @@ from .hand_to_gripper import HandToGripperConfig, hand_to_gripper, smooth_poses
 from .marker_frame import AlignmentConfig, BoardDetector, align_world_to_marker
 from .quality import EpisodeQuality
 from .raw_format import BoardSpec, RawEpisode, RawFormatError, read_raw_episode
+
+BOARD_RUN_FRAMES = 16  # board searches seeded by the previous frame's pose; each run starts afresh
 
 
 @dataclass
@@ -79,7 +80,9 @@ class ConvertedEpisode:
     quality: EpisodeQuality  # detection, alignment, hand and tracking statistics
     rgb: np.ndarray | None = None  # (T, H, W, 3) uint8 when kept
     depth_m: np.ndarray | None = None  # (T, H, W) float32 metres when kept, 0 = no measurement
-    timings_s: dict[str, float] = field(default_factory=dict)  # wall seconds per stage, "<stage>_cpu": CPU
+    # Wall seconds per stage; "<stage>_cpu": CPU seconds of the whole process meanwhile (so it includes
+    # other threads' work, e.g. the encoder of the previous episode when prefetching).
+    timings_s: dict[str, float] = field(default_factory=dict)
 
     @property
     def num_frames(self) -> int:
@@ -121,25 +124,31 @@ def next_step_actions(state_t10: np.ndarray, camera_pose_t9: np.ndarray) -> np.n
 def detect_boards(
     raw: RawEpisode, board: BoardSpec, options: ConversionOptions
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Board poses ``T_cam_marker (K, 4, 4)`` and their frame indices ``(K,)``."""
+    """Board poses ``T_cam_marker (K, 4, 4)`` and their frame indices ``(K,)``.
 
-    def make_detector() -> BoardDetector:
-        return BoardDetector(board, raw.camera, options.board_min_corners, options.board_max_reprojection_px)
-
+    The frames are cut into runs of ``BOARD_RUN_FRAMES``, spread over ``options.threads`` threads
+    (OpenCV releases the GIL); within a run each frame's search starts around the previous frame's
+    board pose. The runs do not depend on the thread count, so neither do the poses.
+    """
     frames = list(range(0, raw.num_frames, max(1, options.board_every)))
-    if options.threads <= 1:
-        detector = make_detector()
-        found = [detector.detect(raw.rgb[t]) for t in frames]
+
+    def detect_run(run: list[int]) -> list:
+        # One detector per run: OpenCV detectors keep internal state.
+        detector = BoardDetector(
+            board, raw.camera, options.board_min_corners, options.board_max_reprojection_px
+        )
+        found, near = [], None
+        for t in run:
+            found.append(detector.detect(raw.rgb[t], near))
+            near = found[-1].T_cam_marker if found[-1] is not None else None
+        return found
+
+    runs = [frames[i : i + BOARD_RUN_FRAMES] for i in range(0, len(frames), BOARD_RUN_FRAMES)]
+    if options.threads <= 1 or len(runs) == 1:
+        found = [d for run in runs for d in detect_run(run)]
     else:
-        local = threading.local()  # one detector per thread: OpenCV detectors keep internal state
-
-        def detect(t: int):
-            if not hasattr(local, "detector"):
-                local.detector = make_detector()
-            return local.detector.detect(raw.rgb[t])
-
-        with ThreadPoolExecutor(options.threads) as pool:
-            found = list(pool.map(detect, frames))
+        with ThreadPoolExecutor(min(options.threads, len(runs))) as pool:
+            found = [d for run in pool.map(detect_run, runs) for d in run]
     hits = [(t, d) for t, d in zip(frames, found, strict=True) if d is not None]
     poses = np.array([d.T_cam_marker for _, d in hits]).reshape(-1, 4, 4)
     return poses, np.array([t for t, _ in hits], dtype=np.int64)
@@ -261,12 +270,14 @@ def convert_raw_dir(
     vcodec: str = "libsvtav1",
     crf: int | None = None,
     encoder_threads: int | None = None,
+    prefetch: bool = True,
 ):
     """Convert every episode of ``raw_dir`` into the LeRobotDataset ``repo_id`` at ``root``.
 
     Bad episodes are reported (one line each, through ``log``) and skipped; the dataset appears at
-    ``root`` only once complete (see :mod:`lerobot_egoavflow.conversion.dataset_writer`). Returns a
-    :class:`~lerobot_egoavflow.conversion.dataset_writer.ConversionReport`.
+    ``root`` only once complete (see :mod:`lerobot_egoavflow.conversion.dataset_writer`). With one
+    worker and ``prefetch``, episode k+1 is converted while episode k is encoded (two episodes in
+    memory). Returns a :class:`~lerobot_egoavflow.conversion.dataset_writer.ConversionReport`.
     """
     from .dataset_writer import WriterOptions, write_dataset
 
@@ -283,4 +294,5 @@ def convert_raw_dir(
         private=private,
         progress=progress,
         log=log,
+        prefetch=prefetch,
     )

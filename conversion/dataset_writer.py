@@ -7,7 +7,9 @@ Design (the datatrove porting pattern of LeRobot, one dataset per shard, then ``
   ``finalize``) in a staging folder next to the output, ``.<name>.partial/episodes/<episode>``. It is
   written under a temporary name and renamed only after ``finalize()`` and a check that every video
   has all its frames, so a finished shard is always complete. ``--workers K`` runs K such jobs in
-  separate processes.
+  separate processes. One worker overlaps two episodes: while LeRobot's writer encodes episode k, a
+  background thread reads and converts episode k+1 (a prefetch of one episode, so at most two
+  episodes are in memory).
 * When every episode is done, the shards are merged in the raw folder's (sorted) order with
   ``lerobot.datasets.aggregate.aggregate_datasets``, the merged dataset is loaded back and checked,
   the quality report is added, and only then is it moved to the output folder. An interrupted run
@@ -27,7 +29,7 @@ import shutil
 import time
 import traceback
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -176,7 +178,8 @@ def write_episode_dataset(
                 on_frame()
         if _dropped_frames(dataset):
             raise RuntimeError(f"the video encoder dropped {_dropped_frames(dataset)} frames")
-        dataset.save_episode()
+        with _no_needless_image_embedding():
+            dataset.save_episode()
     finally:
         dataset.finalize()
     for path, n in _video_frame_counts(Path(root)).items():
@@ -205,20 +208,25 @@ def _check_spec(episode: ConvertedEpisode, spec: DatasetSpec, writer: WriterOpti
         )
 
 
-def convert_to_shard(
-    episode_dir: Path,
+def prepare_episode(
+    episode_dir: Path, board: BoardSpec, options: ConversionOptions, writer: WriterOptions, spec: DatasetSpec
+) -> ConvertedEpisode:
+    """Read and convert one episode, keeping the frames ``writer`` stores, and check it fits ``spec``."""
+    opts = replace(options, keep_rgb=writer.video or writer.depth, keep_depth=writer.depth)
+    episode = convert_episode(episode_dir, board, opts)
+    _check_spec(episode, spec, writer)
+    return episode
+
+
+def write_shard(
+    episode: ConvertedEpisode,
     shard_root: Path,
-    board: BoardSpec,
-    options: ConversionOptions,
     writer: WriterOptions,
     spec: DatasetSpec,
     repo_id: str,
     on_frame: Callable[[], None] | None = None,
 ) -> tuple[EpisodeQuality, dict[str, float]]:
-    """Convert one episode and write it as a finished shard at ``shard_root`` (atomically)."""
-    opts = replace(options, keep_rgb=writer.video or writer.depth, keep_depth=writer.depth)
-    episode = convert_episode(episode_dir, board, opts)
-    _check_spec(episode, spec, writer)
+    """Write a converted episode as a finished shard at ``shard_root`` (atomically)."""
     tmp = shard_root.parent / f".tmp-{shard_root.name}-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -236,6 +244,32 @@ def convert_to_shard(
     return episode.quality, timings
 
 
+def convert_to_shard(
+    episode_dir: Path,
+    shard_root: Path,
+    board: BoardSpec,
+    options: ConversionOptions,
+    writer: WriterOptions,
+    spec: DatasetSpec,
+    repo_id: str,
+    on_frame: Callable[[], None] | None = None,
+) -> tuple[EpisodeQuality, dict[str, float]]:
+    """Convert one episode and write it as a finished shard at ``shard_root`` (atomically)."""
+    episode = prepare_episode(episode_dir, board, options, writer, spec)
+    return write_shard(episode, shard_root, writer, spec, repo_id, on_frame)
+
+
+def _error_result(episode_dir: Path, error: Exception) -> dict[str, Any]:
+    """One episode's error line: the RawFormatError itself, or a bug's type, message and traceback."""
+    if isinstance(error, RawFormatError):
+        return {"episode": episode_dir.name, "error": str(error)}
+    tb = "".join(traceback.format_exception(error, limit=6))
+    return {
+        "episode": episode_dir.name,
+        "error": f"episode '{episode_dir.name}': {type(error).__name__}: {error}\n{tb}",
+    }
+
+
 def _worker_init() -> None:
     import cv2
     import datasets
@@ -248,20 +282,74 @@ def _worker_init() -> None:
     os.environ.setdefault("SVT_LOG", "1")
 
 
+def worker_context() -> multiprocessing.context.BaseContext:
+    """The ``--workers`` process context: a fork server that has imported LeRobot once forks them.
+
+    So no worker imports LeRobot again (~5 s each) and this possibly multi-threaded process is never
+    forked. The server starts with the first pool of a process and serves every later one.
+    """
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(
+        ["lerobot_egoavflow.conversion.dataset_writer", "lerobot.datasets.lerobot_dataset"]
+    )
+    return ctx
+
+
 def _shard_job(args: tuple) -> dict[str, Any]:
     """Process-pool entry: never raises, returns the quality or the error line."""
     episode_dir = args[0]
     try:
         quality, timings = convert_to_shard(*args)
         return {"episode": episode_dir.name, "quality": quality.to_dict(), "timings": timings}
-    except RawFormatError as e:
-        return {"episode": episode_dir.name, "error": str(e)}
-    except Exception as e:  # a bug or an environment problem: keep the other episodes going
-        tb = traceback.format_exc(limit=6)
-        return {
-            "episode": episode_dir.name,
-            "error": f"episode '{episode_dir.name}': {type(e).__name__}: {e}\n{tb}",
-        }
+    except Exception as e:  # a bad episode, a bug or an environment problem: keep the others going
+        return _error_result(episode_dir, e)
+
+
+def _prepare_job(job: tuple) -> ConvertedEpisode | dict[str, Any]:
+    """Prefetch-thread entry: the converted episode, or its error result (never raises)."""
+    episode_dir, _, board, options, writer, spec, _ = job
+    try:
+        return prepare_episode(episode_dir, board, options, writer, spec)
+    except Exception as e:
+        return _error_result(episode_dir, e)
+
+
+def _write_job(job: tuple, episode: ConvertedEpisode, on_frame: Callable[[], None] | None) -> dict[str, Any]:
+    episode_dir, shard_root, _, _, writer, spec, repo_id = job
+    try:
+        quality, timings = write_shard(episode, shard_root, writer, spec, repo_id, on_frame)
+        return {"episode": episode_dir.name, "quality": quality.to_dict(), "timings": timings}
+    except Exception as e:
+        return _error_result(episode_dir, e)
+
+
+def _run_in_this_process(
+    jobs: list[tuple], prefetch: bool, on_frame: Callable[[], None], done: Callable[[tuple, dict], None]
+) -> None:
+    """Convert and write ``jobs`` in order; with ``prefetch`` episode k+1 is converted while k is written.
+
+    The conversion of the next episode (decoding, board detection, flow) runs in one background
+    thread; OpenCV, numpy and the video encoder release the GIL, so the two overlap on two cores.
+    """
+    if not prefetch:
+        for job in jobs:
+            result = _prepare_job(job)
+            if isinstance(result, ConvertedEpisode):
+                result = _write_job(job, result, on_frame)  # the episode's frames are dropped here
+            done(job, result)
+        return
+    pool = ThreadPoolExecutor(1, thread_name_prefix="egoavflow-prefetch")
+    try:
+        upcoming: Future | None = pool.submit(_prepare_job, jobs[0]) if jobs else None
+        for i, job in enumerate(jobs):
+            result = upcoming.result()
+            upcoming = pool.submit(_prepare_job, jobs[i + 1]) if i + 1 < len(jobs) else None
+            if isinstance(result, ConvertedEpisode):
+                result = _write_job(job, result, on_frame)
+            done(job, result)
+    finally:
+        # On an interrupt, do not wait for the episode being prefetched (nothing of it is written).
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 # ---------------------------------------------------------------------------------------------- a raw folder
@@ -317,8 +405,12 @@ def write_dataset(
     private: bool | None = None,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
+    prefetch: bool = True,
 ) -> ConversionReport:
-    """Convert ``raw_dir`` into the LeRobotDataset ``repo_id`` at ``root`` (see the module docstring)."""
+    """Convert ``raw_dir`` into the LeRobotDataset ``repo_id`` at ``root`` (see the module docstring).
+
+    ``prefetch`` (one worker only): convert the next episode while the current one is encoded.
+    """
     import datasets
     from tqdm.auto import tqdm
 
@@ -341,6 +433,7 @@ def write_dataset(
             progress,
             say,
             t_start,
+            prefetch,
         )
     finally:
         if bars:
@@ -348,7 +441,19 @@ def write_dataset(
 
 
 def _write_dataset(
-    raw_dir, repo_id, root, options, writer, workers, resume, push_to_hub, private, progress, say, t_start
+    raw_dir,
+    repo_id,
+    root,
+    options,
+    writer,
+    workers,
+    resume,
+    push_to_hub,
+    private,
+    progress,
+    say,
+    t_start,
+    prefetch,
 ) -> ConversionReport:
     from lerobot.utils.constants import HF_LEROBOT_HOME
     from tqdm.auto import tqdm
@@ -431,20 +536,19 @@ def _write_dataset(
             writer = replace(writer, encoder_threads=per_worker)
     jobs = [(d, shards[d.name], board, options, writer, spec, repo_id) for d in todo]
     if workers <= 1:
-        for job in jobs:
-            before = bar_frames.n
-            result = _shard_job((*job, lambda: bar_frames.update(1)))
-            bar_frames.update(max(0, frame_counts[job[0].name] - (bar_frames.n - before)))
+        written = {"frames": bar_frames.n}
+
+        def done(job: tuple, result: dict[str, Any]) -> None:  # complete the bar for skipped frames
+            bar_frames.update(max(0, frame_counts[job[0].name] - (bar_frames.n - written["frames"])))
+            written["frames"] = bar_frames.n
             collect(result)
+
+        _run_in_this_process(jobs, prefetch, lambda: bar_frames.update(1), done)
     else:
-        # A fork server that has imported LeRobot once forks the workers: no per-worker import (~5 s
-        # each), and no fork of this possibly multi-threaded process.
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(
-            ["lerobot_egoavflow.conversion.dataset_writer", "lerobot.datasets.lerobot_dataset"]
-        )
         n_proc = min(workers, len(jobs)) or 1
-        with ProcessPoolExecutor(max_workers=n_proc, mp_context=ctx, initializer=_worker_init) as pool:
+        with ProcessPoolExecutor(
+            max_workers=n_proc, mp_context=worker_context(), initializer=_worker_init
+        ) as pool:
             futures = {pool.submit(_shard_job, job): job[0].name for job in jobs}
             for fut in as_completed(futures):
                 collect(fut.result())
@@ -474,6 +578,36 @@ def _write_dataset(
         LeRobotDataset(repo_id, root=root).push_to_hub(private=private)
     report.wall_s = time.perf_counter() - t_start
     return report
+
+
+@contextlib.contextmanager
+def _no_needless_image_embedding():
+    """Skip LeRobot's per-row image embedding pass over tables that hold no image (ours never do).
+
+    LeRobot 0.6.1 runs ``embed_images`` (a row-by-row ``datasets.map``) on every episode table it
+    saves and on every data file it merges, whatever the features; with videos and arrays only it
+    changes nothing but costs about 1 ms per frame each time. Tables with an image feature still go
+    through it. Everything else is LeRobot's code.
+    """
+    from datasets.features.features import require_storage_embed
+    from lerobot.datasets import dataset_writer as lerobot_writer
+    from lerobot.datasets import io_utils
+
+    original = io_utils.embed_images
+
+    def embed_images(dataset):
+        if any(require_storage_embed(f) for f in dataset.features.values()):
+            return original(dataset)
+        return dataset
+
+    modules = [m for m in (io_utils, lerobot_writer) if getattr(m, "embed_images", None) is original]
+    for m in modules:
+        m.embed_images = embed_images
+    try:
+        yield
+    finally:
+        for m in modules:
+            m.embed_images = original
 
 
 @contextlib.contextmanager
@@ -507,13 +641,13 @@ def _typed_data_parquet(features: dict[str, dict[str, Any]]):
 def _merge(repo_id: str, sources: list[Path], merged: Path, expected_frames: int) -> None:
     """Aggregate ``sources`` into ``merged`` and load it back to check that nothing is missing."""
     from lerobot.datasets.aggregate import aggregate_datasets
-    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.io_utils import load_info
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if merged.exists():
         shutil.rmtree(merged)
-    features = LeRobotDatasetMetadata(repo_id, root=sources[0]).features
-    with _typed_data_parquet(features):
+    features = load_info(sources[0]).features  # info.json only (the full metadata loads in ~0.3 s)
+    with _typed_data_parquet(features), _no_needless_image_embedding():
         aggregate_datasets(
             repo_ids=[f"{repo_id}-part{i}" for i in range(len(sources))],
             aggr_repo_id=repo_id,

@@ -156,8 +156,8 @@ class RawEpisode:
         return int(self.tracks.shape[1])
 
     def depth_m(self) -> np.ndarray:
-        """Depth in metres as float32, 0 where there is no measurement."""
-        return self.depth.astype(np.float32) * np.float32(self.depth_scale)
+        """Depth in metres as float32, 0 where there is no measurement (one pass, no uint16 -> float copy)."""
+        return np.multiply(self.depth, np.float32(self.depth_scale), dtype=np.float32)
 
 
 # ---------------------------------------------------------------------------------------------- reading
@@ -268,10 +268,11 @@ class _Reader:
         if path.is_dir():
 
             def load(p: Path) -> np.ndarray:
-                img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+                # Decoded as RGB by the codec (no BGR -> RGB pass over the frame afterwards).
+                img = cv2.imread(str(p), cv2.IMREAD_COLOR_RGB)
                 if img is None:
                     raise self.fail(f"rgb/{p.name}", "-", "unreadable image")
-                return cv2.cvtColor(self.check_size(img, camera, f"rgb/{p.name}"), cv2.COLOR_BGR2RGB)
+                return self.check_size(img, camera, f"rgb/{p.name}")
 
             return self.load_frames(load, self.frame_files(path), (camera.height, camera.width, 3), np.uint8)
         return self.decode_video(path, camera)

@@ -25,10 +25,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shlex
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, fields, replace
@@ -38,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_egoavflow.sim.tasks import TASK_NAMES
+from lerobot_egoavflow.stages import console_script, run_logged, warmup_steps
 
 SCHEMA_VERSION = 1
 METHODS = ("egoavflow", "hvi", "fixed")
@@ -187,24 +186,6 @@ def check_config(out: Path, config: BenchmarkConfig) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- stages
-def _cli(name: str) -> str:
-    path = Path(sys.executable).parent / name
-    if not path.exists():
-        raise FileNotFoundError(f"{name} not found beside {sys.executable}; is the environment installed?")
-    return str(path)
-
-
-def _run_logged(cmd: list[str], log_file: Path) -> None:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    with log_file.open("a") as log:
-        log.write(f"$ {shlex.join(cmd)}\n")
-        log.flush()
-        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, check=False)
-    if proc.returncode != 0:
-        tail = "".join(log_file.read_text().splitlines(keepends=True)[-40:])
-        raise RuntimeError(f"{Path(cmd[0]).name} failed (exit {proc.returncode}); log {log_file}:\n{tail}")
-
-
 def stage_demos(
     task: str, task_dir: Path, config: BenchmarkConfig, state: TaskState, progress: bool = True
 ) -> Path:
@@ -266,19 +247,20 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
     if done >= steps:
         pass
     elif done > 0:
-        _run_logged(
+        run_logged(
             [
-                _cli("lerobot-train"),
+                console_script("lerobot-train"),
                 f"--config_path={model / 'train_config.json'}",
                 "--resume=true",
                 f"--steps={steps}",
             ],
             log,
+            append=True,
         )
     else:
         shutil.rmtree(train_dir, ignore_errors=True)  # started but no checkpoint yet: start again
         cmd = [
-            _cli("lerobot-train"),
+            console_script("lerobot-train"),
             "--policy.type=egoavflow",
             f"--policy.preset={config.preset}",
             f"--policy.device={config.resolved_device()}",
@@ -294,6 +276,9 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
             f"--log_freq={max(1, min(200, steps // 10))}",
             f"--seed={config.train_seed}",
             "--wandb.enable=false",
+            # The public code's 500 warm-up steps are for runs of tens of thousands of steps; a short
+            # run would spend most of it warming up.
+            f"--policy.scheduler_warmup_steps={warmup_steps(steps)}",
         ]
         if config.hidden_dim is not None:
             cmd.append(f"--policy.hidden_dim={config.hidden_dim}")
@@ -301,7 +286,7 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
             cmd.append(f"--policy.num_heads={config.num_heads}")
         if config.relative_actions:
             cmd.append("--policy.relative_actions=true")
-        _run_logged(cmd, log)
+        run_logged(cmd, log, append=True)
     if _last_step(train_dir) < steps:
         raise RuntimeError(f"{log}: lerobot-train stopped at step {_last_step(train_dir)} of {steps}")
     state.mark(

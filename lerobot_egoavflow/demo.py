@@ -14,32 +14,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+from lerobot_egoavflow.stages import console_script, run_logged, warmup_steps
+
 REPO_ID = "egoavflow/demo"
-
-
-def _cli(name: str) -> str:
-    """Path of a console script installed beside this interpreter (lerobot-train, lerobot-eval, ...)."""
-    path = Path(sys.executable).parent / name
-    if not path.exists():
-        raise FileNotFoundError(f"{name} not found beside {sys.executable}; is the environment installed?")
-    return str(path)
-
-
-def _run(cmd: list[str], log_file: Path) -> None:
-    """Run a pipeline stage as its own process (as a user would), its log kept in ``log_file``."""
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    with log_file.open("w") as log:
-        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, check=False)
-    if proc.returncode != 0:
-        tail = "".join(log_file.read_text().splitlines(keepends=True)[-40:])
-        raise RuntimeError(f"{Path(cmd[0]).name} failed (exit {proc.returncode}); log {log_file}:\n{tail}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,9 +57,9 @@ def convert(raw_dir: Path, dataset_root: Path) -> None:
 
 def train(dataset_root: Path, out_dir: Path, steps: int, batch_size: int, seed: int, log: Path) -> Path:
     """Stage 3: ``lerobot-train`` with the small preset; returns the final pretrained_model folder."""
-    _run(
+    run_logged(
         [
-            _cli("lerobot-train"),
+            console_script("lerobot-train"),
             "--policy.type=egoavflow",
             "--policy.preset=small",
             "--policy.device=cpu",
@@ -93,6 +75,7 @@ def train(dataset_root: Path, out_dir: Path, steps: int, batch_size: int, seed: 
             f"--log_freq={max(1, steps // 10)}",
             f"--seed={seed}",
             "--wandb.enable=false",
+            f"--policy.scheduler_warmup_steps={warmup_steps(steps)}",
         ],
         log,
     )
@@ -103,9 +86,9 @@ def evaluate(
     policy_dir: Path, task: str, view_sampling: str, episodes: int, out_dir: Path, log: Path
 ) -> dict:
     """Stage 4: ``lerobot-eval`` in the simulated scene; returns LeRobot's aggregated metrics."""
-    _run(
+    run_logged(
         [
-            _cli("lerobot-eval"),
+            console_script("lerobot-eval"),
             f"--policy.path={policy_dir}",
             f"--policy.view_sampling={view_sampling}",
             "--policy.device=cpu",
@@ -156,8 +139,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nEgoAVFlow demo, task '{args.task}', {args.eval_episodes} episodes per method:")
     for label, metrics in results.items():
         success = metrics.get("pc_success", float("nan"))
-        vis = metrics.get("avg_visible_fraction", metrics.get("avg_sum_reward", float("nan")))
-        print(f"  {label:<24} success {success:5.1f} %   mean visible fraction {vis:.3f}")
+        # The env's reward is each step's R_vis; lerobot-eval reports its sum per episode (it keeps no
+        # episode lengths), so this is visibility summed over the steps, not a mean.
+        vis = metrics.get("avg_sum_reward", float("nan"))
+        print(f"  {label:<24} success {success:5.1f} %   R_vis summed over steps {vis:.1f}")
     print(f"done in {time.perf_counter() - t0:.0f} s; everything is under {work}")
     (work / "summary.json").write_text(json.dumps(results, indent=2))
     return 0

@@ -86,15 +86,23 @@ def r_close(
 def r_margin(r_vis_perturbed_mj: np.ndarray, lambda_var: float = 0.1) -> np.ndarray:
     """R_marg = min_j R_vis^(j) * (1 - lambda_var * Var_j R_vis^(j)) over the J perturbed viewpoints.
 
-    ``Var`` is the population variance (``ddof = 0``) over ``j``.
+    ``Var`` is the population variance (``ddof = 0``) over ``j``, computed as ``np.var`` does it
+    (operation for operation, so bit-identical) without its per-call overhead.
     """
     r = np.asarray(r_vis_perturbed_mj, dtype=np.float64)
-    return r.min(axis=-1) * (1.0 - lambda_var * r.var(axis=-1))
+    J = r.shape[-1]
+    dev = r - np.add.reduce(r, axis=-1, keepdims=True) / J
+    var = np.add.reduce(np.multiply(dev, dev, out=dev), axis=-1) / J
+    return np.minimum.reduce(r, axis=-1) * (1.0 - lambda_var * var)
 
 
 def r_safe(camera_pos_mt3: np.ndarray, gripper_pos_t3: np.ndarray, sigma_safe: float = 0.1) -> np.ndarray:
-    """R_safe = -1/T sum_t exp(-||c_t - a_t|| / sigma_safe), with ``a_t`` the end-effector position."""
-    d = np.linalg.norm(np.asarray(camera_pos_mt3) - np.asarray(gripper_pos_t3), axis=-1)
+    """R_safe = -1/T sum_t exp(-||c_t - a_t|| / sigma_safe), with ``a_t`` the end-effector position.
+
+    The norm is summed in ``np.linalg.norm``'s order, ``(x^2 + y^2) + z^2`` (bit-identical to it).
+    """
+    sq = np.square(np.asarray(camera_pos_mt3) - np.asarray(gripper_pos_t3))
+    d = np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2])
     return -np.exp(-d / sigma_safe).mean(axis=-1)
 
 
@@ -123,12 +131,33 @@ def perturbation_rotations(n_steps: int, config: RewardConfig) -> tuple[np.ndarr
     return dpos, rotvec_to_matrix(omega)
 
 
+def perturbation_factors(dR_tj33: np.ndarray) -> np.ndarray:
+    """The right factors of :func:`compose_rotations`, nominal first: ``(T, 3, 3 (1 + J))`` with
+    ``[t, i, 3 p + l] = dR_p[t][i, l]``, ``dR_0 = I`` and ``dR_p = dR_tj33[:, p - 1]``."""
+    T = dR_tj33.shape[0]
+    dR_tp33 = np.concatenate([np.broadcast_to(np.eye(3), (T, 1, 3, 3)), dR_tj33], axis=1)
+    return np.ascontiguousarray(dR_tp33.transpose(0, 2, 1, 3).reshape(T, 3, -1))
+
+
+def compose_rotations(R_tm33: np.ndarray, dR_t3p3: np.ndarray) -> np.ndarray:
+    """``R_m dR_p`` for every candidate ``m`` and perturbation ``p`` at every step: ``(T, M, 3, P, 3)``.
+
+    One BLAS product ``(3M, 3) @ (3, 3P)`` per step instead of ``M P`` 3x3 products (ten times
+    faster). Every composition in this module goes through here, so the reward's perturbed poses and
+    :func:`perturb_poses`' agree bit for bit.
+    """
+    T, M = R_tm33.shape[:2]
+    out = np.matmul(np.ascontiguousarray(R_tm33).reshape(T, 3 * M, 3), dR_t3p3)
+    return out.reshape(T, M, 3, -1, 3)
+
+
 def perturb_poses(
     R_mt33: np.ndarray, c_mt3: np.ndarray, dpos_tj3: np.ndarray, dR_tj33: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rotations ``(M, T, 3, 3)`` and centres ``(M, T, 3)`` to ``(M, 1 + J, T, ...)``: index 0 the
     poses themselves, 1..J the perturbed ones (``R dR``, ``c + dpos``)."""
-    R_all = np.concatenate([R_mt33[:, None], R_mt33[:, None] @ np.swapaxes(dR_tj33, 0, 1)[None]], axis=1)
+    R_tmp33 = compose_rotations(np.swapaxes(R_mt33, 0, 1), perturbation_factors(dR_tj33))
+    R_all = R_tmp33.transpose(1, 3, 0, 2, 4)
     c_all = np.concatenate([c_mt3[:, None], c_mt3[:, None] + np.swapaxes(dpos_tj3, 0, 1)[None]], axis=1)
     return R_all, c_all
 
@@ -146,17 +175,46 @@ def perturb_camera_poses(
 # --- the per-replan reward --------------------------------------------------------------------------
 
 
-def _rot6d_to_matrix(r6_mt6: np.ndarray) -> np.ndarray:
-    """:func:`rot6d_to_matrix` written out per component: bit-identical, without ``np.cross``'s and
-    ``np.linalg.norm``'s per-call overhead (the reward decodes a few hundred poses per call)."""
-    a0, a1, a2, b0, b1, b2 = (r6_mt6[..., k] for k in range(6))
-    n = np.maximum(np.sqrt(a0 * a0 + a1 * a1 + a2 * a2), 1e-9)
-    x0, x1, x2 = a0 / n, a1 / n, a2 / n
-    z0, z1, z2 = x1 * b2 - x2 * b1, x2 * b0 - x0 * b2, x0 * b1 - x1 * b0
-    n = np.maximum(np.sqrt(z0 * z0 + z1 * z1 + z2 * z2), 1e-9)
-    z0, z1, z2 = z0 / n, z1 / n, z2 / n
-    y0, y1, y2 = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
-    return np.stack([x0, y0, z0, x1, y1, z1, x2, y2, z2], axis=-1).reshape(*r6_mt6.shape[:-1], 3, 3)
+# The 9-D pose's rotation components a (3:6) and b (6:9), each twice: rows x0 x1 x2 x0 x1 x2 make the
+# cross product (x cross b)_j = x_{j+1} b_{j+2} - x_{j+2} b_{j+1} three operations on shifted views.
+_A2_B2_ROWS = np.array([3, 4, 5, 3, 4, 5, 6, 7, 8, 6, 7, 8])
+
+
+def _rotations_tm33(camera_pose_mt9: np.ndarray) -> np.ndarray:
+    """:func:`rot6d_to_matrix` of the poses ``(M, T, 9)`` as ``(T, M, 3, 3)``, bit-identical to it.
+
+    Gram-Schmidt on component-major ``(3, T, M)`` arrays: about 20 numpy operations for all poses
+    rather than ``np.cross``'s and ``np.linalg.norm``'s overhead (norms summed in their order).
+    """
+    ab = camera_pose_mt9.transpose(2, 1, 0).take(_A2_B2_ROWS, axis=0)  # (12, T, M)
+    a2, b2 = ab[:6], ab[6:]
+    R_tm33 = np.empty((*ab.shape[1:], 3, 3))
+    x, y, z = (R_tm33[..., l].transpose(2, 0, 1) for l in range(3))  # the columns, (3, T, M) views
+    sq = np.square(a2[:3])
+    n = np.add(sq[0], sq[1])
+    n += sq[2]
+    np.maximum(np.sqrt(n, out=n), 1e-9, out=n)
+    x2 = np.divide(a2, n, out=a2)
+    np.multiply(x2[1:4], b2[2:5], out=z)
+    z -= np.multiply(x2[2:5], b2[1:4], out=sq)
+    np.square(z, out=sq)
+    np.add(sq[0], sq[1], out=n)
+    n += sq[2]
+    np.maximum(np.sqrt(n, out=n), 1e-9, out=n)
+    z /= n
+    z2 = np.concatenate([z, z])
+    np.multiply(z2[1:4], x2[2:5], out=y)
+    y -= np.multiply(z2[2:5], x2[1:4], out=sq)
+    x[...] = x2[:3]
+    return R_tm33
+
+
+def _count_per_pose(visible_nk: np.ndarray, T: int) -> np.ndarray:
+    """The number of visible segments of each of the ``B`` trajectories in ``(N, B * T)``: ``(B,)``."""
+    per_camera_k = np.add.reduce(
+        visible_nk.view(np.uint8), axis=0, dtype=np.uint16 if len(visible_nk) < 2**16 else np.intp
+    )
+    return np.add.reduce(per_camera_k.reshape(-1, T), axis=-1, dtype=np.intp)
 
 
 class _SegmentLayout:
@@ -166,8 +224,10 @@ class _SegmentLayout:
     innermost: per-camera quantities ``(3, K)`` broadcast along the outer axes, so every numpy
     operation runs on long contiguous rows (numpy's short inner loops over 3 components or N points
     are what made the straightforward layout slow). The pass writes into buffers allocated here once
-    per replan rather than into fresh temporaries. Rays go to Embree in this order (measured: the
-    order of the rays does not change Embree's time here).
+    per replan rather than into fresh temporaries, and rays go to Embree in this order as views of
+    them (measured: the order of the rays does not change Embree's time here). Temporaries are one
+    component, ``(N, K)``, wide: the pass is bound by memory traffic, and the smaller footprint beat
+    ``(3, N, K)`` temporaries by 30-60 us a call at M = 10, J = 5 (fewer, larger operations).
     """
 
     def __init__(self, q_tn3: np.ndarray, B: int, robot: StepwiseMeshOcclusion | None):
@@ -175,15 +235,167 @@ class _SegmentLayout:
         K = B * T
         self.q_3nk = np.ascontiguousarray(np.tile(q_tn3.transpose(2, 1, 0), (1, 1, B)))
         self.k_of_s = np.tile(np.arange(K), N)  # camera of each segment (flat index into (N, K))
-        if robot is not None:  # each camera's step box and its shift into the robot BVH, (3, K)
-            self.box_lo_3k = np.ascontiguousarray(np.tile(robot.box_lo_t3.T, (1, B)))
-            self.box_hi_3k = np.ascontiguousarray(np.tile(robot.box_hi_t3.T, (1, B)))
+        if robot is not None:  # each camera's step box (lower, upper corner) and its shift into the BVH
+            self.box_lo_hi_23k = np.tile(np.stack([robot.box_lo_t3.T, robot.box_hi_t3.T]), (1, 1, B))
             self.shift_3k = np.ascontiguousarray(np.tile(robot.shift_t3.T, (1, B)))
-        self.d_3nk, self.p_3nk, self.a_3nk, self.b_3nk, self.e_3nk = (np.empty((3, N, K)) for _ in range(5))
-        self.length_nk, self.tfar_nk, self.s0_nk, self.s1_nk, self.tmp_nk = (
-            np.empty((N, K)) for _ in range(5)
+        self.d_3nk = np.empty((3, N, K))
+        self.length_nk, self.tfar_nk, self.s0_nk, self.s1_nk = (np.empty((N, K)) for _ in range(4))
+        self.scratch_3nk = np.empty((3, N, K))  # three (N, K) temporaries
+        self.d32_3nk, self.origin32_3nk = np.empty((3, N, K), np.float32), np.empty((3, N, K), np.float32)
+        self.tfar32_nk = np.empty((N, K), np.float32)
+        self.visible_nk, self.crossing_nk, self.scene_live_nk = (
+            np.empty((N, K), dtype=bool) for _ in range(3)
         )
-        self.visible_nk, self.mask_nk = np.empty((N, K), dtype=bool), np.empty((N, K), dtype=bool)
+        self.checks_5nk = np.empty((5, N, K), dtype=bool)
+
+
+def _camera_coordinate(
+    R_33k: np.ndarray, d_3nk: np.ndarray, l: int, out_nk: np.ndarray, tmp_nk: np.ndarray
+) -> np.ndarray:
+    """Component ``l`` of ``p = R^T (q - c)``: ``(d_0 R_0l + d_1 R_1l) + d_2 R_2l``, ``(N, K)``."""
+    np.multiply(R_33k[0, l], d_3nk[0], out=out_nk)
+    out_nk += np.multiply(R_33k[1, l], d_3nk[1], out=tmp_nk)
+    out_nk += np.multiply(R_33k[2, l], d_3nk[2], out=tmp_nk)
+    return out_nk
+
+
+def _segments_in_view(
+    w: _SegmentLayout, c_3k: np.ndarray, R_33k: np.ndarray, camera: PinholeCamera, margin_px: float
+) -> np.ndarray:
+    """f for every segment into ``w.visible_nk``, with the segment vectors ``q - c`` in ``w.d_3nk``.
+
+    The arithmetic of :meth:`PinholeCamera.sees` on ``p = R^T (q - c)``, operation for operation
+    (``u = x fx / z + cx`` as ``(x fx) (1 / z) + cx``), so that no point at the image border flips.
+    """
+    d = np.subtract(w.q_3nk, c_3k[:, None], out=w.d_3nk)
+    u, inv_z, tmp = w.scratch_3nk
+    checks = w.checks_5nk  # z > 0, u >= m, v >= m, u < W - m, v < H - m
+    z = _camera_coordinate(R_33k, d, 2, inv_z, tmp)
+    np.greater(z, 0.0, out=checks[0])
+    np.reciprocal(z, out=inv_z)  # read only where z > 0
+    image = ((camera.fx, camera.cx, camera.width), (camera.fy, camera.cy, camera.height))
+    for l, (focal, centre, size) in enumerate(image):
+        _camera_coordinate(R_33k, d, l, u, tmp)
+        u *= focal
+        u *= inv_z
+        u += centre
+        np.greater_equal(u, margin_px, out=checks[1 + l])
+        np.less(u, size - margin_px, out=checks[3 + l])
+    return np.logical_and.reduce(checks, axis=0, out=w.visible_nk)
+
+
+def _segment_lengths(w: _SegmentLayout, surface_eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """``|q - c|`` (summed in the order of ``np.linalg.norm``, for R_close) and the far parameter
+    ``1 - eps / |q - c|`` of every segment (:func:`segment_far_parameter`), into the layout."""
+    tmp = w.scratch_3nk[0]
+    length = np.square(w.d_3nk[0], out=w.length_nk)
+    length += np.square(w.d_3nk[1], out=tmp)
+    length += np.square(w.d_3nk[2], out=tmp)
+    np.sqrt(length, out=length)
+    tfar = np.divide(surface_eps, length, out=w.tfar_nk)
+    np.subtract(1.0, tfar, out=tfar)
+    return length, tfar
+
+
+def _scene_rays(w: _SegmentLayout, scene: MeshOcclusion, c_3k: np.ndarray) -> int:
+    """The scene's rays of all segments into the layout's float32 buffers; returns how many are live.
+
+    The rays of :meth:`MeshOcclusion.rays_blocked`, in the layout's order, so Embree reads them as
+    views and nothing is gathered: those out of view or shorter than ``surface_eps`` (never blocked)
+    get ``tfar = -1``, which Embree drops before any traversal (about 6 ns a ray, against about 60 ns
+    a traced one). ``w.scene_live_nk`` holds the live ones.
+    """
+    live = np.greater(w.tfar_nk, 0.0, out=w.scene_live_nk)
+    live &= w.visible_nk
+    n_live = int(np.count_nonzero(live))
+    if n_live == 0:
+        return 0
+    # Origins per camera, then broadcast (a ufunc writing float64 results to float32 runs ~10x slower).
+    np.copyto(w.origin32_3nk, (c_3k - scene.center[:, None]).astype(np.float32)[:, None])
+    np.copyto(w.d32_3nk, w.d_3nk)
+    np.copyto(w.tfar32_nk, w.tfar_nk)
+    if n_live < live.size:
+        np.copyto(w.tfar32_nk, -1.0, where=np.logical_not(live, out=w.checks_5nk[0]))
+    return n_live
+
+
+def _clear_scene_blocked(w: _SegmentLayout, scene: MeshOcclusion, n_live: int) -> None:
+    """Clear ``w.visible_nk`` where the scene blocks the segment (Embree on :func:`_scene_rays`)."""
+    blocked = occluded_query(
+        scene.scene,
+        w.origin32_3nk.reshape(3, -1).T,
+        w.d32_3nk.reshape(3, -1).T,
+        w.tfar32_nk.reshape(-1),
+        scene.num_threads,
+    ).reshape(w.visible_nk.shape)
+    if n_live < blocked.size:
+        blocked &= w.scene_live_nk  # embreex reports the dropped rays as occluded
+    w.visible_nk &= np.logical_not(blocked, out=blocked)
+
+
+def _clip_to_step_boxes(w: _SegmentLayout, c_3k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`StepwiseMeshOcclusion.clip_to_step_boxes` on the layout: ``(s0, s1)``, each ``(N, K)``.
+
+    The same slab test with the same roundings, one axis at a time: ``1 / d`` then products, and
+    ``min``/``max`` grouped differently (which gives the same values and the same signed zeros).
+    """
+    lo_c_3k, hi_c_3k = w.box_lo_hi_23k - c_3k
+    s0, s1 = w.s0_nk, w.s1_nk
+    a, b, inv = w.scratch_3nk
+    for j in range(3):
+        np.reciprocal(w.d_3nk[j], out=inv)
+        np.multiply(lo_c_3k[j], inv, out=a)
+        np.multiply(hi_c_3k[j], inv, out=b)
+        if j == 0:
+            np.minimum(a, b, out=s0)
+            np.maximum(a, b, out=s1)
+        else:
+            np.maximum(s0, np.minimum(a, b, out=inv), out=s0)
+            np.minimum(s1, np.maximum(a, b, out=inv), out=s1)
+    np.maximum(s0, 0.0, out=s0)
+    np.minimum(s1, w.tfar_nk, out=s1)
+    return s0, s1
+
+
+def _robot_rays(w: _SegmentLayout, c_3k: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The robot's rays of the segments in view that cross their step's box: ``(segment index (S,),
+    start, direction (S, 3) and tfar (S,) float32)``.
+
+    :meth:`StepwiseMeshOcclusion.rays_blocked`'s rays, clipped to the box and shifted into the step's
+    cell of the BVH, computed (like every per-segment array) before any Embree query: the queries'
+    traversals push the pass's arrays out of the cache.
+    """
+    s0, s1 = _clip_to_step_boxes(w, c_3k)
+    crossing = np.greater_equal(s1, s0, out=w.crossing_nk)
+    crossing &= w.visible_nk
+    s_idx = np.flatnonzero(crossing)
+    k_idx = w.k_of_s.take(s_idx)
+    d_3s = w.d_3nk.reshape(3, -1).take(s_idx, axis=1)
+    s0, s1 = s0.reshape(-1).take(s_idx), s1.reshape(-1).take(s_idx)
+    start_3s = c_3k.take(k_idx, axis=1)
+    start_3s += s0 * d_3s
+    start_3s += w.shift_3k.take(k_idx, axis=1)
+    return s_idx, start_3s.astype(np.float32).T, d_3s.astype(np.float32).T, (s1 - s0).astype(np.float32)
+
+
+def _clear_robot_blocked(
+    w: _SegmentLayout, robot: StepwiseMeshOcclusion, rays: tuple[np.ndarray, ...]
+) -> int:
+    """Clear ``w.visible_nk`` where the robot blocks a segment still visible after the scene's query
+    (Embree on :func:`_robot_rays`, the others dropped with ``tfar = -1``); returns how many were live."""
+    s_idx, start_s3, d_s3, tfar_s = rays
+    flat = w.visible_nk.reshape(-1)
+    clear = flat.take(s_idx)
+    n_live = int(np.count_nonzero(clear))
+    if n_live == 0:
+        return 0
+    if n_live < len(s_idx):
+        np.copyto(tfar_s, -1.0, where=~clear)
+    blocked = occluded_query(robot.scene, start_s3, d_s3, tfar_s, robot.num_threads)
+    if n_live < len(s_idx):
+        blocked &= clear
+    flat[s_idx[blocked]] = False
+    return n_live
 
 
 class VisibilityReward:
@@ -199,6 +411,7 @@ class VisibilityReward:
         self.config = config or RewardConfig()
         self._prepared = False
         self._scene, self._scene_key = None, None
+        self.queried_rays = {"scene": 0, "robot": 0}  # rays Embree traced in the last call
 
     def prepare(
         self,
@@ -248,10 +461,10 @@ class VisibilityReward:
         self.query_points_tn3 = q
         self.gripper_pos_t3 = a[:, :3]
         self._dpos, self._dR = perturbation_rotations(T, self.config)
-        # The perturbations with the nominal pose first (dR = I, dpos = 0), component-major (3, [3,] P, T).
-        dR_pt33 = np.concatenate([np.broadcast_to(np.eye(3), (1, T, 3, 3)), np.swapaxes(self._dR, 0, 1)])
+        # The perturbations with the nominal pose first (dR = I, dpos = 0): compose_rotations' right
+        # factors and the centre offsets component-major, (3, P, T).
+        self._dR_t3p3 = perturbation_factors(self._dR)
         dpos_pt3 = np.concatenate([np.zeros((1, T, 3)), np.swapaxes(self._dpos, 0, 1)])
-        self._dR_pt33 = np.ascontiguousarray(dR_pt33)
         self._dpos_3pt = np.ascontiguousarray(dpos_pt3.transpose(2, 0, 1))
         self._layouts: dict[int, _SegmentLayout] = {}
         self._prepared = True
@@ -281,113 +494,36 @@ class VisibilityReward:
         if T_all.shape[-3:] != (T, 4, 4):
             raise ValueError(f"VisibilityReward: camera poses must be (..., {T}, 4, 4), got {T_all.shape}")
         T_k44 = T_all.reshape(-1, 4, 4)
-        visible_nk, _ = self._visibility(
-            np.ascontiguousarray(T_k44[:, :3, 3].T), np.ascontiguousarray(T_k44[:, :3, :3].transpose(1, 2, 0))
-        )
-        return visible_nk.reshape(N, -1, T).transpose(1, 2, 0).reshape(*T_all.shape[:-3], T, N)
+        c_3k = np.ascontiguousarray(T_k44[:, :3, 3].T)
+        w, pending = self._segment_pass(c_3k, np.ascontiguousarray(T_k44[:, :3, :3].transpose(1, 2, 0)))
+        self._run_queries(w, pending)
+        return w.visible_nk.reshape(N, -1, T).transpose(1, 2, 0).reshape(*T_all.shape[:-3], T, N)
 
-    def _visibility(self, c_3k: np.ndarray, R_33k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """All ``N x K`` segments of ``K = B * T`` camera poses (``k = b * T + t``; centres ``(3, K)``,
-        rotations ``(3, 3, K)``) in one pass: ``(visible (N, K) bool, |q - c| (N, K))``.
+    def _segment_pass(self, c_3k: np.ndarray, R_33k: np.ndarray) -> tuple[_SegmentLayout, tuple]:
+        """Every per-segment array of the ``N x K`` segments of ``K = B * T`` camera poses
+        (``k = b * T + t``; centres ``(3, K)``, rotations ``(3, 3, K)``): field of view into
+        ``w.visible_nk``, lengths ``|q - c|`` into ``w.length_nk``, and the scene's and robot's rays.
 
-        The field-of-view test, the segment parameters and the robot-box clip run on the whole
-        layout at once; only the segments in view go to the scene's occlusion query, and only those
-        in view, not blocked by the scene and crossing their step's robot box to the robot's. The
-        returned arrays are the layout's buffers, overwritten by the next call.
+        Returns the layout (its buffers are overwritten by the next call) and the pending queries for
+        :meth:`_run_queries`.
         """
-        K = c_3k.shape[1]
-        cam = self.camera
-        m = self.config.margin_px
-        w = self._layout(K // self.query_points_tn3.shape[0])
-        d, p, tmp = w.d_3nk, w.p_3nk, w.a_3nk
-        np.subtract(w.q_3nk, c_3k[:, None], out=d)  # segment vectors q - c
-        # Camera-frame coordinates p_l = sum_j d_j R_jl (rows of (R^T (q - c))^T), then PinholeCamera.sees.
-        np.multiply(R_33k[0][:, None], d[0], out=p)
-        p += np.multiply(R_33k[1][:, None], d[1], out=tmp)
-        p += np.multiply(R_33k[2][:, None], d[2], out=tmp)
-        x, y, z = p
-        inv_z, visible, mask = w.tmp_nk, w.visible_nk, w.mask_nk
+        w = self._layout(c_3k.shape[1] // self.query_points_tn3.shape[0])
         with np.errstate(divide="ignore", invalid="ignore"):
-            np.divide(1.0, z, out=inv_z)  # read only where z > 0
-            x *= cam.fx
-            x *= inv_z
-            x += cam.cx
-            y *= cam.fy
-            y *= inv_z
-            y += cam.cy
-            np.greater(z, 0.0, out=visible)
-            visible &= np.greater_equal(x, m, out=mask)
-            visible &= np.less(x, cam.width - m, out=mask)
-            visible &= np.greater_equal(y, m, out=mask)
-            visible &= np.less(y, cam.height - m, out=mask)
-        dd = np.multiply(d, d, out=tmp)
-        length = np.add(dd[0], dd[1], out=w.length_nk)  # the order np.linalg.norm sums in (r_close)
-        length += dd[2]
-        np.sqrt(length, out=length)
-        if self._scene is not None or self._robot is not None:
-            self._occlude(c_3k, w)
-        return visible, length
+            _segments_in_view(w, c_3k, R_33k, self.camera, self.config.margin_px)
+            _segment_lengths(w, self.config.surface_eps)
+            robot_rays = None if self._robot is None else _robot_rays(w, c_3k)
+            n_scene = 0 if self._scene is None else _scene_rays(w, self._scene, c_3k)
+        return w, (n_scene, robot_rays)
 
-    def _occlude(self, c_3k: np.ndarray, w: _SegmentLayout) -> None:
-        """Clear ``w.visible_nk`` where the scene or the robot blocks the segment.
-
-        Rays are handed to Embree as transposed views of the component-major arrays (embreex reads
-        any strides), so no row-major copies are made.
-        """
-        visible = w.visible_nk
-        flat = visible.reshape(-1)
-        d_3s = w.d_3nk.reshape(3, -1)
-        with np.errstate(divide="ignore"):  # segment_far_parameter, into the layout's buffer
-            tfar_nk = np.divide(self.config.surface_eps, w.length_nk, out=w.tfar_nk)
-        np.subtract(1.0, tfar_nk, out=tfar_nk)
-        scene, robot = self._scene, self._robot
-        if scene is not None:
-            s_idx = np.flatnonzero(flat)
-            if len(s_idx) == 0:
-                return
-            tfar = tfar_nk.reshape(-1).take(s_idx)
-            origins_3k = (c_3k - scene.center[:, None]).astype(np.float32)
-            blocked = occluded_query(
-                scene.scene,
-                origins_3k.take(w.k_of_s.take(s_idx), axis=1).T,
-                d_3s.take(s_idx, axis=1).astype(np.float32).T,
-                np.maximum(tfar, 0.0).astype(np.float32),
-                scene.num_threads,
-            )
-            blocked &= tfar > 0
-            flat[s_idx[blocked]] = False
-        if robot is None:
-            return
-        # Slab test against each segment's step box: StepwiseMeshOcclusion.clip_to_step_boxes on the layout.
-        inv, a, b, near = w.p_3nk, w.a_3nk, w.b_3nk, w.e_3nk
-        s0, s1, tmp, crossing = w.s0_nk, w.s1_nk, w.tmp_nk, w.mask_nk
-        with np.errstate(divide="ignore", invalid="ignore"):
-            np.divide(1.0, w.d_3nk, out=inv)
-            np.multiply((w.box_hi_3k - c_3k)[:, None], inv, out=b)
-            np.multiply((w.box_lo_3k - c_3k)[:, None], inv, out=a)
-            np.minimum(a, b, out=near)
-            far = np.maximum(a, b, out=b)
-            np.maximum(np.maximum(near[0], near[1], out=s0), np.maximum(near[2], 0.0, out=tmp), out=s0)
-            np.minimum(np.minimum(far[0], far[1], out=s1), np.minimum(far[2], tfar_nk, out=tmp), out=s1)
-            np.greater_equal(s1, s0, out=crossing)
-        crossing &= visible
-        s_idx = np.flatnonzero(crossing)
-        if len(s_idx) == 0:
-            return
-        k_idx = w.k_of_s.take(s_idx)
-        d = d_3s.take(s_idx, axis=1)
-        s0, s1 = s0.reshape(-1).take(s_idx), s1.reshape(-1).take(s_idx)
-        start = c_3k.take(k_idx, axis=1)
-        start += s0 * d
-        start += w.shift_3k.take(k_idx, axis=1)
-        blocked = occluded_query(
-            robot.scene,
-            start.astype(np.float32).T,
-            d.astype(np.float32).T,
-            (s1 - s0).astype(np.float32),
-            robot.num_threads,
-        )
-        flat[s_idx[blocked]] = False
+    def _run_queries(self, w: _SegmentLayout, pending: tuple) -> None:
+        """The Embree queries of :meth:`_segment_pass`: clear ``w.visible_nk`` where the scene, then
+        the robot (for the segments still visible), blocks the segment. Records the number of rays
+        each query traced in ``self.queried_rays`` (the others are dropped unqueried)."""
+        n_scene, robot_rays = pending
+        if n_scene:
+            _clear_scene_blocked(w, self._scene, n_scene)
+        n_robot = 0 if robot_rays is None else _clear_robot_blocked(w, self._robot, robot_rays)
+        self.queried_rays = {"scene": n_scene, "robot": n_robot}
 
     def __call__(self, camera_pose_mt9: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Total reward ``(M,)`` and its terms ``{"vis", "close", "margin", "safe"}`` (each ``(M,)``)."""
@@ -402,19 +538,22 @@ class VisibilityReward:
         M, P = len(v), 1 + cfg.n_perturb
         # The nominal poses and their J perturbations (as perturb_poses), k = (m * P + p) * T + t:
         # R_all = R dR, c_all = c + dpos, with dR = I and dpos = 0 at p = 0 (exact).
-        R_all = np.matmul(_rot6d_to_matrix(v[..., 3:9])[:, None], self._dR_pt33)  # (M, P, T, 3, 3)
-        R_33k = R_all.transpose(3, 4, 0, 1, 2).reshape(3, 3, -1)
+        R_tmp33 = compose_rotations(_rotations_tm33(v), self._dR_t3p3)
+        R_33k = R_tmp33.transpose(2, 4, 1, 3, 0).reshape(3, 3, -1)
         c_3k = (v[..., :3].transpose(2, 0, 1)[:, :, None] + self._dpos_3pt[:, None]).reshape(3, -1)
-        visible_nk, length_nk = self._visibility(c_3k, R_33k)
-        # R_vis of every pose: the count of visible segments over T N, exactly r_vis's mean of 0 / 1.
-        vis = visible_nk.reshape(N, M, P, T).sum(axis=(0, 3)) / (T * N)  # (M, 1 + J)
-        # R_close from the nominal segments' lengths |q - c| (the numbers r_close computes), (M, T, N).
-        d_mtn = np.ascontiguousarray(length_nk.reshape(N, M, P, T)[:, :, 0].transpose(1, 2, 0))
+        w, pending = self._segment_pass(c_3k, R_33k)
+        # R_close from the nominal segments' lengths |q - c| (the numbers r_close computes), (M, T, N);
+        # its mean as np.mean computes it (the sum, then / T N).
+        d_mtn = np.ascontiguousarray(w.length_nk.reshape(N, M, P, T)[:, :, 0].transpose(1, 2, 0))
         if cfg.close_mode == "peak":
             d_mtn = np.abs(d_mtn - cfg.close_peak)
+        close = np.add.reduce(np.exp(-d_mtn), axis=(-2, -1)) / (T * N)
+        self._run_queries(w, pending)
+        # R_vis of every pose: the count of visible segments over T N, exactly r_vis's mean of 0 / 1.
+        vis = _count_per_pose(w.visible_nk, T).reshape(M, P) / (T * N)  # (M, 1 + J)
         terms = {
             "vis": vis[:, 0],
-            "close": np.exp(-d_mtn).mean(axis=(-2, -1)),
+            "close": close,
             "margin": r_margin(vis[:, 1:], cfg.lambda_var) if cfg.n_perturb else np.zeros(M),
             "safe": r_safe(v[..., :3], self.gripper_pos_t3, cfg.sigma_safe),
         }

@@ -163,6 +163,31 @@ def test_cli_skips_bad_episodes_converts_the_rest_and_exits_nonzero(template, tm
         np.testing.assert_array_equal(np.asarray(hf[feat.ACTION])[rows], ep.action.astype(np.float32))
 
 
+def test_one_worker_prefetch_keeps_errors_per_episode_and_writes_what_no_prefetch_writes(
+    template, tmp_path, capsys
+):
+    raw = _copy(template, tmp_path / "raw", ["episode_000", "episode_002"])
+    shutil.copytree(template / "episode_001", raw / "episode_001_bad")  # converted in the background
+    _corrupt_unreadable_image(raw / "episode_001_bad")
+    outputs = {}
+    for flag in ([], ["--no-prefetch"]):
+        out = tmp_path / f"out{len(flag)}"
+        args = ["--raw-dir", str(raw), "--repo-id", "test/prefetch", "--root", str(out), "--no-progress"]
+        assert main([*args, "--no-video", *flag]) == 1
+        captured = capsys.readouterr()
+        errors = [line for line in (captured.out + captured.err).splitlines() if line.startswith("error: ")]
+        assert errors == ["error: episode 'episode_001_bad': rgb/000003.png: -: unreadable image"]
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        hf = LeRobotDataset("test/prefetch", root=out).hf_dataset.with_format("numpy")
+        outputs[len(flag)] = {
+            k: np.asarray(hf[k]) for k in (feat.STATE, feat.FLOW, feat.ACTION, "episode_index")
+        }
+    assert len(outputs[0]["episode_index"]) == 2 * N_FRAMES
+    for key, value in outputs[0].items():
+        np.testing.assert_array_equal(value, outputs[1][key])
+
+
 def test_output_exists_or_interrupted_run_needs_resume(template, tmp_path, capsys):
     raw = _copy(template, tmp_path / "raw", ["episode_000"])
     out = tmp_path / "out"

@@ -16,7 +16,12 @@ from lerobot_egoavflow.conversion.hand_to_gripper import (
     gripper_frame_from_keypoints,
     self_occluded,
 )
-from lerobot_egoavflow.conversion.marker_frame import AlignmentConfig, BoardDetector, align_world_to_marker
+from lerobot_egoavflow.conversion.marker_frame import (
+    AlignmentConfig,
+    BoardDetector,
+    _refine_pose,
+    align_world_to_marker,
+)
 from lerobot_egoavflow.conversion.raw_format import (
     BoardSpec,
     RawFormatError,
@@ -127,6 +132,51 @@ def test_board_detection_recovers_the_drawn_pose():
     behind = invert_transform(look_at(np.array([0.08, 0.13, 0.5]), np.array([0.08, 0.13, 0.0])))
     blank = np.full((cam.height, cam.width, 3), 128, np.uint8)
     np.testing.assert_array_equal(draw_board(blank, cam, behind, board), blank)
+
+
+def test_board_search_near_a_previous_pose_gives_the_whole_frame_pose():
+    cam = D435_COLOR
+    board = BoardSpec()
+    rng = np.random.default_rng(4)
+    detector = BoardDetector(board, cam)
+    for _ in range(4):
+        target = np.array([0.078, 0.13, 0.0]) + rng.normal(0, 0.02, 3)
+        eye = np.array([0.08, -0.25, -0.45]) + rng.normal(0, 0.05, 3)
+        T_cam_marker = invert_transform(look_at(eye, target, rng.normal(0, 0.2)))
+        img = draw_board(np.full((cam.height, cam.width, 3), 128, np.uint8), cam, T_cam_marker, board)
+        img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+        whole = detector.detect(img)
+        moved = T_cam_marker.copy()
+        moved[:3, 3] += [0.01, -0.005, 0.01]  # the board 1 cm off: searched around, found well inside
+        near = detector.detect(img, near=moved)
+        far = T_cam_marker.copy()
+        far[:3, 3] += [0.25, 0.0, 0.0]  # nowhere near: the region search fails, the whole frame does not
+        fallback = detector.detect(img, near=far)
+        assert whole is not None and near is not None and fallback is not None
+        assert detector._search_region(moved, img.shape) is not None
+        np.testing.assert_allclose(near.T_cam_marker, whole.T_cam_marker, atol=1e-6)
+        np.testing.assert_array_equal(fallback.T_cam_marker, whole.T_cam_marker)
+        assert near.n_corners == whole.n_corners == 8
+
+
+def test_pose_refinement_matches_opencv_levenberg_marquardt():
+    cam = D435_COLOR
+    board = BoardSpec()
+    cv_board = board.to_cv2()
+    rng = np.random.default_rng(5)
+    obj = np.asarray(cv_board.getChessboardCorners(), dtype=np.float64)
+    for _ in range(5):
+        eye = np.array([0.08, -0.25, -0.45]) + rng.normal(0, 0.05, 3)
+        T = invert_transform(look_at(eye, np.array([0.078, 0.13, 0.0]), rng.normal(0, 0.3)))
+        img = cv2.projectPoints(obj, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], cam.K, None)[0].reshape(-1, 2)
+        img += rng.normal(0, 0.3, img.shape)  # corner noise, so the optimum is not the true pose
+        _, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, cam.K, None, flags=cv2.SOLVEPNP_IPPE)
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, cam.K, None, rvecs[0].copy(), tvecs[0].copy())
+        R, t, err = _refine_pose(obj, img, cam.K, cv2.Rodrigues(rvecs[0])[0], tvecs[0].reshape(3))
+        np.testing.assert_allclose(R, cv2.Rodrigues(rvec)[0], atol=1e-7)
+        np.testing.assert_allclose(t, tvec.reshape(3), atol=1e-8)
+        proj = cv2.projectPoints(obj, rvec, tvec, cam.K, None)[0].reshape(-1, 2)
+        assert err == pytest.approx(np.sqrt(np.mean(np.sum((proj - img) ** 2, axis=1))), rel=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------- alignment

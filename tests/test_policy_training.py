@@ -54,3 +54,36 @@ def test_small_preset_loss_halves_within_300_steps(tmp_path):
             assert final[key] < 0.5 * initial[key], figures
     finally:
         torch.set_num_threads(threads)
+
+
+def test_frame_cache_serves_exactly_lerobots_items(tmp_path):
+    """The in-memory training view gives every item LeRobot's ``__getitem__`` gives (windows clamped
+    to the episode, padding masks, task string)."""
+    import pickle
+
+    from lerobot_egoavflow.policies.egoavflow.frame_cache import FrameCache, cache_frames
+
+    root = tmp_path / "dataset"
+    make_policy_dataset(root, n_episodes=3, n_frames=20, seed=2)
+    cfg = EgoAVFlowConfig(preset="small", device="cpu")
+    meta = LeRobotDataset("egoavflow/policy-test", root=root).meta
+    dataset = LeRobotDataset(
+        "egoavflow/policy-test", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta)
+    )
+    cached = cache_frames(dataset)
+    assert isinstance(cached, FrameCache) and len(cached) == len(dataset) == 60
+    for i in range(len(dataset)):
+        want, got = dataset[i], cached[i]
+        assert want.keys() == got.keys()
+        for key, value in want.items():
+            if isinstance(value, torch.Tensor):
+                assert value.dtype == got[key].dtype and torch.equal(value, got[key]), (i, key)
+            else:
+                assert value == got[key]
+    assert any(bool(dataset[i][f"{ACTION}_is_pad"].any()) for i in range(len(dataset)))
+    assert cached.meta is dataset.meta and cached.num_episodes == 3
+    clone = pickle.loads(pickle.dumps(cached))  # data loader workers receive a pickled copy
+    assert torch.equal(clone[7][ACTION], dataset[7][ACTION])
+    # Filtered to some episodes, items are left to LeRobot.
+    subset = LeRobotDataset("egoavflow/policy-test", root=root, episodes=[1])
+    assert cache_frames(subset) is subset

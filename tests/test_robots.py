@@ -289,9 +289,10 @@ def test_configs_registry_and_placement():
         T = cfg.T_marker_base
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(T[:3, 2], [0, 0, -1], atol=1e-12)  # base up = out of the table = -z_marker
-    # The two arms face each other across the board.
+    # Both arms face the board from its near side, the Z1 behind the WidowX (where the person stood).
     np.testing.assert_allclose(WIDOWX_250S.T_marker_base[:3, 0], [0, 1, 0], atol=1e-12)
-    np.testing.assert_allclose(Z1_D435.T_marker_base[:3, 0], [0, -1, 0], atol=1e-12)
+    np.testing.assert_allclose(Z1_D435.T_marker_base[:3, 0], [0, 1, 0], atol=1e-12)
+    assert Z1_D435.T_marker_base[1, 3] < WIDOWX_250S.T_marker_base[1, 3] < 0.0
     assert WIDOWX_250S.control_hz == Z1_D435.control_hz == 4.0
     np.testing.assert_allclose(WIDOWX_250S.max_joint_step(), np.pi / 4)
 

@@ -1,6 +1,8 @@
 """Simulated egocentric human demonstrations: the hand model, the raw files, and what the converter
 recovers from them (known ground truth)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -10,8 +12,12 @@ from lerobot_egoavflow.conversion.hand_to_gripper import gripper_closed, gripper
 from lerobot_egoavflow.conversion.raw_format import read_board, read_raw_episode
 
 from lerobot_egoavflow.geometry import rotation_angle
+from lerobot_egoavflow.geometry.se3 import invert_transform
+from lerobot_egoavflow.robots.config import Z1_D435
+from lerobot_egoavflow.robots.kinematics import RobotKinematics
 from lerobot_egoavflow.sim.demos import episode_name, main
 from lerobot_egoavflow.sim.human_demos import DemoConfig, HumanDemoGenerator, hand_keypoints
+from lerobot_egoavflow.sim.scene import T_MARKER_WORLD
 
 torch.set_num_threads(1)
 CONFIG = DemoConfig(image_width=320)
@@ -69,7 +75,7 @@ def test_cli_writes_the_raw_layout_and_resumes(tmp_path):
     argv = ["--task", "towel", "--episodes", "1", "--out", str(tmp_path), "--width", "160", "--quiet"]
     assert main([*argv, "--scene-mesh", str(tmp_path / "scene.ply")]) == 0
     mesh = trimesh.load(tmp_path / "scene.ply", force="mesh")
-    assert len(mesh.faces) == 12 * (2 + 3 + 6)  # table, board, shelf (3 boxes), drawer (6 boxes)
+    assert len(mesh.faces) == 12 * (3 + 3 + 6)  # table, board, Z1 riser, shelf (3 boxes), drawer (6 boxes)
     folder = tmp_path / episode_name("towel", 0)
     ep = read_raw_episode(folder)
     assert (
@@ -81,3 +87,32 @@ def test_cli_writes_the_raw_layout_and_resumes(tmp_path):
     assert (folder / "meta.json").stat().st_mtime_ns == stamp
     assert not list(tmp_path.glob(".*.tmp"))
     assert main(["--task", "towel", "--episodes", "0", "--out", str(tmp_path)]) == 1
+
+
+# Share of head-camera poses the task's Z1 reaches exactly (6-D, by IK). Measured 0.72-0.92 on
+# spray, toilet paper and towel (IK's restarts vary with the process's torch RNG state), 0.45 on the
+# doll, whose Z1 stands to the side for its oracle views at the price of reach.
+MIN_REACHED = {"spray": 0.6, "doll": 0.3, "toilet_paper": 0.6, "towel": 0.6}
+
+
+@pytest.mark.parametrize("task", sorted(MIN_REACHED))
+def test_the_human_head_camera_poses_are_within_the_z1s_reach(task):
+    """pi_v learns the human's head-camera poses: the Z1, placed for the task, can execute them
+    (IK checked by forward kinematics); from across the table (the old placement) it reaches none."""
+    gen = HumanDemoGenerator(task, CONFIG)
+    poses = []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        T_world_cam = gen._head(rng, gen._motion(rng))
+        poses.append(T_MARKER_WORLD @ T_world_cam[:: max(1, len(T_world_cam) // 12)])
+    T_base_cam = invert_transform(gen.task.T_marker_z1_base) @ np.concatenate(poses)
+    kin = RobotKinematics(Z1_D435)
+    ik = kin.inverse(T_base_cam)
+    error_m = np.linalg.norm(kin.forward(ik.q)[:, :3, 3] - T_base_cam[:, :3, 3], axis=1)
+    assert np.mean(ik.converged & (error_m < 0.005)) >= MIN_REACHED[task]
+    assert np.median(error_m) < 0.01
+    across = replace(
+        Z1_D435, base_xyz_in_marker=(0.078, 0.62, 0.0), base_rpy_in_marker=(np.pi, 0.0, -np.pi / 2)
+    )
+    T_across_cam = invert_transform(across.T_marker_base) @ np.concatenate(poses)
+    assert not kin.inverse(T_across_cam).converged.any()

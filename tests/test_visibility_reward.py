@@ -9,12 +9,15 @@ from lerobot_egoavflow.geometry import (
     camera_pose9_from_transform,
     camera_pose9_to_transform,
     make_transform,
+    rot6d_to_matrix,
     rotvec_to_matrix,
 )
 from lerobot_egoavflow.raycasting import MeshOcclusion, StepwiseMeshOcclusion
 from lerobot_egoavflow.visibility_reward import (
     RewardConfig,
     VisibilityReward,
+    _clip_to_step_boxes,
+    _rotations_tm33,
     perturb_camera_poses,
     r_close,
     r_margin,
@@ -64,6 +67,24 @@ def reference_in_fov(T_marker_cam: np.ndarray, q: np.ndarray, margin_px: float) 
     u = CAMERA.fx * p[0] / p[2] + CAMERA.cx
     v = CAMERA.fy * p[1] / p[2] + CAMERA.cy
     return margin_px <= u < CAMERA.width - margin_px and margin_px <= v < CAMERA.height - margin_px
+
+
+def reference_visibility(scene, robot_tv3, robot_f3, q, T_all, margin_px) -> np.ndarray:
+    """Brute-force r^vis of poses ``(*B, T, 4, 4)``: explicit projection, union mesh per step, nearest hit."""
+    T, N = q.shape[:2]
+    expected = np.zeros((*T_all.shape[:-3], T, N), dtype=bool)
+    for t in range(T):
+        meshes = [] if scene is None else [scene]
+        if robot_tv3 is not None:
+            meshes.append(trimesh.Trimesh(robot_tv3[t], robot_f3, process=False))
+        union = trimesh.util.concatenate(meshes) if meshes else None
+        poses = T_all[..., t, :, :].reshape(-1, 4, 4)
+        blocked = reference_blocked(
+            union, np.repeat(poses[:, :3, 3], N, axis=0), np.tile(q[t], (len(poses), 1))
+        )
+        fov = np.array([reference_in_fov(P, qi, margin_px) for P in poses for qi in q[t]])
+        expected[..., t, :] = (fov & ~blocked).reshape(*T_all.shape[:-3], N)
+    return expected
 
 
 def thin_wall(rng, centre, normal, thickness):
@@ -172,6 +193,70 @@ def test_r_vis_matches_brute_force_on_1000_random_scenes():
     # Every case occurs often enough for the agreement to mean something.
     for key in ("fov_out", "scene_blocked", "robot_blocked", "visible", "behind_wall"):
         assert counts[key] > 0.02 * counts["segments"], counts
+
+
+def test_all_segments_in_view_match_brute_force():
+    """When every segment is in view and longer than eps, all go to Embree (no ray is dropped)."""
+    rng = np.random.default_rng(11)
+    config = RewardConfig(n_perturb=2, sigma_pos=0.01, sigma_rot=0.01, surface_eps=EPS)
+    all_in_view, blocked = 0, 0
+    for _ in range(20):
+        scene, robot_tv3, robot_f3, q, T_cam = random_scene(rng)
+        q = q.copy()
+        q[:, 2] = q[:, 3] + rng.normal(size=(len(q), 3)) * 0.01  # in front of the camera, not behind it
+        reward = VisibilityReward(CAMERA, config)
+        reward.prepare(q, np.zeros((len(q), 10)), robot_tv3, robot_f3, scene)
+        T_all = perturb_camera_poses(T_cam, reward._dpos, reward._dR)
+        expected = reference_visibility(scene, robot_tv3, robot_f3, q, T_all, config.margin_px)
+        np.testing.assert_array_equal(reward.visibility(T_all), expected)
+        if reference_visibility(None, None, None, q, T_all, config.margin_px).all():
+            assert reward.queried_rays["scene"] == expected.size
+            all_in_view += 1
+            blocked += int((~expected).sum())
+    assert all_in_view >= 3 and blocked > 0, (all_in_view, blocked)
+
+
+def test_segments_shorter_than_eps_are_never_blocked():
+    """A point within eps of the camera is visible through a wall and from inside the robot."""
+    eye = np.array([0.0, 0.0, 1.0])
+    T_cam = look_at(eye, np.zeros(3))[None, None]  # looking down -z
+    wall = trimesh.creation.box([1.0, 1.0, 0.001]).apply_translation([0.0, 0.0, 1.0 - 0.003])
+    robot = trimesh.creation.box([0.2, 0.2, 0.2]).apply_translation(eye)  # the camera inside it
+    q = np.array([[[0.0, 0.0, 1.0 - 0.006], [0.0, 0.0, 1.0 - 0.3], [0.001, 0.0, 1.0 - 0.008]]])
+    reward = VisibilityReward(CAMERA, RewardConfig(n_perturb=0, surface_eps=EPS))
+    for robot_tv3, robot_f3, scene in [(None, None, wall), (robot.vertices[None], robot.faces, None)]:
+        reward.prepare(q, np.zeros((1, 10)), robot_tv3, robot_f3, scene)
+        got = reward.visibility(T_cam)
+        np.testing.assert_array_equal(got, [[[True, False, True]]])
+        np.testing.assert_array_equal(got, reference_visibility(scene, robot_tv3, robot_f3, q, T_cam, 3.0))
+
+
+def test_fused_helpers_are_bit_identical_to_their_references():
+    rng = np.random.default_rng(4)
+    v = rng.normal(size=(7, 5, 9)) * rng.choice([1e-6, 1.0, 1e3], size=(7, 5, 1))
+    v[0, 0, 6:9] = 0.0  # a zero second column
+    np.testing.assert_array_equal(_rotations_tm33(v).transpose(1, 0, 2, 3), rot6d_to_matrix(v[..., 3:9]))
+    # The slab test, on segments with direction components exactly zero and ends on the box faces.
+    scene, robot_tv3, robot_f3, q, T_cam = random_scene(rng)
+    q = q.copy()
+    q[:, 0, 0] = T_cam[0, :, 0, 3]  # d_x = 0 for the first candidate
+    robot = StepwiseMeshOcclusion(robot_tv3, robot_f3)
+    q[:, 1, 1] = robot.box_lo_t3[:, 1]
+    reward = VisibilityReward(CAMERA, RewardConfig(n_perturb=1))
+    reward.prepare(q, np.zeros((len(q), 10)), robot_tv3, robot_f3, scene)
+    T_all = perturb_camera_poses(T_cam, reward._dpos, reward._dR)
+    T_k44 = T_all.reshape(-1, 4, 4)
+    c_3k = np.ascontiguousarray(T_k44[:, :3, 3].T)
+    w, _ = reward._segment_pass(c_3k, np.ascontiguousarray(T_k44[:, :3, :3].transpose(1, 2, 0)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s0, s1 = _clip_to_step_boxes(w, c_3k)
+    origins = c_3k[:, w.k_of_s].T
+    d, tfar = w.d_3nk.reshape(3, -1).T, w.tfar_nk.reshape(-1)
+    assert (d == 0).any()
+    ref0, ref1 = robot.clip_to_step_boxes(origins, d, tfar, w.k_of_s % len(q))
+    for got, ref in [(s0.reshape(-1), ref0), (s1.reshape(-1), ref1)]:
+        np.testing.assert_array_equal(got, ref)  # NaN where NaN
+        np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))
 
 
 def test_surface_eps_semantics_on_thin_walls():

@@ -147,8 +147,11 @@ WIDOWX_250S = RobotConfig(
     notes="Interbotix WidowX 250 6DOF; joint table from the vendor's public description.",
 )
 
-# Unitree Z1 carrying a RealSense D435 on a flange bracket, the camera arm. Opposite the WidowX,
-# facing it across the board (base +x along marker -y), base z up (marker -z).
+# Unitree Z1 carrying a RealSense D435 on a flange bracket, the camera arm. It stands where the
+# demonstrating person stood, behind the WidowX and above the table top (on a riser), facing
+# the board (base +x along marker +y), base z up (marker -z): from there the head-camera
+# poses of the human demonstrations are within its reach (docs/robots.md), so pi_v's viewpoints are
+# executable. The simulation's tasks may move it sideways (``Task.T_marker_z1_base``).
 Z1_D435 = RobotConfig(
     name="z1_d435",
     urdf="z1_d435.urdf",
@@ -160,8 +163,8 @@ Z1_D435 = RobotConfig(
     velocity_limits=(3.14,) * 6,
     home_qpos=(0.0, 0.785, -0.261, -0.523, 0.0, 0.0),
     camera_link="camera_color_optical_frame",
-    base_xyz_in_marker=(0.078, 0.62, 0.0),
-    base_rpy_in_marker=(math.pi, 0.0, -math.pi / 2),
+    base_xyz_in_marker=(0.078, -0.70, -0.25),
+    base_rpy_in_marker=(math.pi, 0.0, math.pi / 2),
     driver="unitree_z1_sdk",
     reach_m=0.74,
     payload_kg=3.0,

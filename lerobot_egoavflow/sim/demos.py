@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
             args.task, args.episodes, args.out, args.seed, config, args.rgb_format, not args.quiet
         )
         if args.scene_mesh:
-            static_scene_mesh(Task(args.task).fixtures, SceneConfig(board=config.board)).export(
+            task = Task(args.task)
+            static_scene_mesh(task.fixtures, SceneConfig(board=config.board), task.T_marker_z1_base).export(
                 args.scene_mesh
             )
     except (ValueError, OSError) as err:

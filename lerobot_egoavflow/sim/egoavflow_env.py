@@ -160,7 +160,11 @@ class EgoAVFlowEnv(gym.Env):
         self.task_description = self.task_spec.description
         self.render_mode = render_mode
         self._max_episode_steps = int(episode_length)
-        self.scene = SimScene(self.task_spec.fixtures, (self.task_spec.object.model,))
+        self.scene = SimScene(
+            self.task_spec.fixtures,
+            (self.task_spec.object.model,),
+            T_marker_z1_base=self.task_spec.T_marker_z1_base,
+        )
         self._obj = self.task_spec.object.model.name
         self.wx: ArmHandle = self.scene.wx
         self.z1: ArmHandle = self.scene.z1

@@ -74,7 +74,8 @@ def plan_waypoints(task: Task, T_world_obj: np.ndarray, cfg: PlanConfig = PlanCo
         wps += [Waypoint(np.array([out[0], out[1], carry_z]), ys, 1.0, cfg.lift_step)]
     else:
         above = np.array([grasp[0], grasp[1], carry_z])
-        wps += [Waypoint(above, ys, 0.0, cfg.carry_step), Waypoint(grasp, ys, 0.0, cfg.carry_step)]
+        # A pause above the object before going down: the camera settles on a view from above first.
+        wps += [Waypoint(above, ys, 0.0, cfg.carry_step, hold=2), Waypoint(grasp, ys, 0.0, cfg.carry_step)]
         wps += [Waypoint(grasp, ys, 1.0, cfg.fine_step, hold=cfg.close_steps)]
         wps += [Waypoint(above, ys, 1.0, cfg.lift_step)]
     # The object keeps its pose in the tool frame; place its base at the goal slot, turned with the tool.

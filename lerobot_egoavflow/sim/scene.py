@@ -94,7 +94,8 @@ class ObjectModel:
 class SceneConfig:
     timestep: float = 0.002  # physics step, seconds (125 steps per 4 Hz control step)
     table_min_xy: tuple[float, float] = (-0.55, -0.9)  # table top extent in the world frame, metres
-    table_max_xy: tuple[float, float] = (0.5, 0.42)
+    table_max_xy: tuple[float, float] = (0.5, 1.05)  # reaches under the Z1 behind the WidowX
+    riser_half_width: float = 0.09  # the block the Z1 stands on (its base is above the table top), metres
     table_thickness: float = 0.04
     board: BoardSpec = field(default_factory=BoardSpec)  # the printed ChArUco board on the table
     servo_bandwidth_hz: float = 25.0  # arm joint servos: critically damped at this natural frequency
@@ -171,24 +172,62 @@ def _robot_spec(config: RobotConfig, group: int, scene_cfg: SceneConfig) -> mujo
     return spec
 
 
-def static_scene_mesh(fixtures: tuple[Fixture, ...], config: SceneConfig | None = None) -> trimesh.Trimesh:
+def _base_geoms(cfg: SceneConfig, T_marker_z1_base: np.ndarray) -> list[tuple[str, Geom]]:
+    """The named static geoms every task shares: table top, board, the Z1's riser (world frame)."""
+    (x0, y0), (x1, y1) = cfg.table_min_xy, cfg.table_max_xy
+    w, h = cfg.board.size_m
+    margin = cfg.board.square_length / 2  # the paper margin draw_board paints
+    geoms = [
+        (
+            "table",
+            Geom(
+                "box",
+                ((x1 - x0) / 2, (y1 - y0) / 2, cfg.table_thickness / 2),
+                ((x0 + x1) / 2, (y0 + y1) / 2, -cfg.table_thickness / 2),
+                rgba=(0.62, 0.5, 0.38, 1.0),
+            ),
+        ),
+        # The board lies face up: marker (x, y) -> world (x, -y).
+        (
+            "board",
+            Geom(
+                "box",
+                (w / 2 + margin, h / 2 + margin, 0.0005),
+                (w / 2, -h / 2, 0.0005),
+                rgba=(0.92, 0.92, 0.9, 1.0),
+            ),
+        ),
+    ]
+    base_z1 = (T_WORLD_MARKER @ T_marker_z1_base)[:3, 3]
+    if base_z1[2] > 1e-6:  # a riser block from the table top up to the Z1's base
+        half = cfg.riser_half_width
+        geoms.append(
+            (
+                "z1_riser",
+                Geom(
+                    "box",
+                    (half, half, base_z1[2] / 2),
+                    (base_z1[0], base_z1[1], base_z1[2] / 2),
+                    rgba=(0.3, 0.3, 0.32, 1.0),
+                ),
+            )
+        )
+    return geoms
+
+
+def static_scene_mesh(
+    fixtures: tuple[Fixture, ...],
+    config: SceneConfig | None = None,
+    T_marker_z1_base: np.ndarray | None = None,
+) -> trimesh.Trimesh:
     """The static scene (table, board, fixtures) as one triangle mesh in the marker frame.
 
     The ground truth of the environment mesh ``M^e`` the view sampler ray-casts against (the paper
     reconstructs it with nvblox); ``EgoAVFlowConfig.scene_mesh_path`` can point to it.
     """
     cfg = config or SceneConfig()
-    (x0, y0), (x1, y1) = cfg.table_min_xy, cfg.table_max_xy
-    w, h = cfg.board.size_m
-    margin = cfg.board.square_length / 2
-    geoms = [
-        Geom(
-            "box",
-            ((x1 - x0) / 2, (y1 - y0) / 2, cfg.table_thickness / 2),
-            ((x0 + x1) / 2, (y0 + y1) / 2, -cfg.table_thickness / 2),
-        ),
-        Geom("box", (w / 2 + margin, h / 2 + margin, 0.0005), (w / 2, -h / 2, 0.0005)),
-    ]
+    T_z1 = Z1_D435.T_marker_base if T_marker_z1_base is None else T_marker_z1_base
+    geoms = [g for _, g in _base_geoms(cfg, T_z1)]
     geoms += [g for fixture in fixtures for g in fixture.geoms]
     parts = []
     for g in geoms:
@@ -233,8 +272,9 @@ class ArmHandle:
 class SimScene:
     """The compiled scene and handles to everything the env, the oracle and the demo player move.
 
-    ``robots=False`` leaves both arms out (the human demonstrations); ``hand=True`` adds the
-    mocap bodies of a human hand and forearm (see :mod:`lerobot_egoavflow.sim.human_demos`).
+    ``robots=False`` leaves both arms out (the human demonstrations); ``hand_bones`` adds the
+    mocap bodies of a human hand and forearm (see :mod:`lerobot_egoavflow.sim.human_demos`);
+    ``T_marker_z1_base`` places the camera arm elsewhere than its config's default (a task's).
     """
 
     def __init__(
@@ -244,6 +284,7 @@ class SimScene:
         config: SceneConfig | None = None,
         robots: bool = True,
         hand_bones: int = 0,
+        T_marker_z1_base: np.ndarray | None = None,
     ):
         self.config = config or SceneConfig()
         cfg = self.config
@@ -253,25 +294,13 @@ class SimScene:
         spec.compiler.autolimits = True
         world = spec.worldbody
 
-        (x0, y0), (x1, y1) = cfg.table_min_xy, cfg.table_max_xy
-        table = Geom(
-            "box",
-            ((x1 - x0) / 2, (y1 - y0) / 2, cfg.table_thickness / 2),
-            ((x0 + x1) / 2, (y0 + y1) / 2, -cfg.table_thickness / 2),
-            rgba=(0.62, 0.5, 0.38, 1.0),
-        )
-        _add_geom(world, table, GROUP_SCENE, name="table")
+        T_marker_base = {
+            WIDOWX_250S.name: WIDOWX_250S.T_marker_base,
+            Z1_D435.name: Z1_D435.T_marker_base if T_marker_z1_base is None else np.asarray(T_marker_z1_base),
+        }
+        for name, geom in _base_geoms(cfg, T_marker_base[Z1_D435.name]):
+            _add_geom(world, geom, GROUP_SCENE, name=name)
         self.board = cfg.board
-        w, h = cfg.board.size_m
-        margin = cfg.board.square_length / 2  # the paper margin draw_board paints
-        # The board lies face up: marker (x, y) -> world (x, -y).
-        board_geom = Geom(
-            "box",
-            (w / 2 + margin, h / 2 + margin, 0.0005),
-            (w / 2, -h / 2, 0.0005),
-            rgba=(0.92, 0.92, 0.9, 1.0),
-        )
-        _add_geom(world, board_geom, GROUP_SCENE, name="board")
         for fixture in fixtures:
             for geom in fixture.geoms:
                 _add_geom(world, geom, GROUP_SCENE)
@@ -293,7 +322,7 @@ class SimScene:
         if robots:
             for config, prefix in ((WIDOWX_250S, WIDOWX_PREFIX), (Z1_D435, Z1_PREFIX)):
                 group = GROUP_WIDOWX if prefix == WIDOWX_PREFIX else GROUP_Z1
-                T_world_base = T_WORLD_MARKER @ config.T_marker_base
+                T_world_base = T_WORLD_MARKER @ T_marker_base[config.name]
                 if T_world_base[2, 2] < 0.999:
                     raise ValueError(
                         f"robot config {config.name!r}: T_marker_base does not stand the base upright on the "

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lerobot_egoavflow.geometry.se3 import make_transform
+from lerobot_egoavflow.robots.config import Z1_D435
 from lerobot_egoavflow.sim.scene import Fixture, Geom, ObjectModel
 
 TASK_NAMES = ("spray", "doll", "toilet_paper", "towel")
@@ -266,6 +267,13 @@ _TASKS = {
 }
 
 
+# Where the Z1 stands, per task, when not at its config's default (marker frame, metres). A camera
+# behind the WidowX sees into a shelf past the arm only from the side away from it: the doll's goal
+# shelf is on the left, so its camera arm stands to the right (measured: oracle success on 3 seeds
+# 1/3 at the default, 3/3 here; the other tasks succeed from the default).
+_Z1_BASE_XYZ = {"doll": (0.30, -0.75, -0.20)}
+
+
 @dataclass(frozen=True)
 class TaskConfig:
     start_jitter_xy: float = 0.02  # half range of the uniform start position offset, metres (fixture frame)
@@ -289,6 +297,11 @@ class Task:
         start_fixture, self.start_slot = _FIXTURES[start_kind](start_site, self.object, f"start_{start_kind}")
         goal_fixture, self.goal_slot = _FIXTURES[goal_kind](goal_site, self.object, f"goal_{goal_kind}")
         self.fixtures = (start_fixture, goal_fixture)
+        self.T_marker_z1_base = Z1_D435.T_marker_base  # the camera arm's base (calibration, marker frame)
+        if name in _Z1_BASE_XYZ:
+            self.T_marker_z1_base = make_transform(
+                self.T_marker_z1_base[:3, :3], np.asarray(_Z1_BASE_XYZ[name])
+            )
         # On the goal floor either side of where the object will stand.
         half = 0.06 if self.goal_slot.kind == "shelf" else 0.055
         x = 0.03 if self.goal_slot.kind == "shelf" else 0.02

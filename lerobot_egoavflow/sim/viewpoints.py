@@ -44,9 +44,11 @@ def look_at_world(position_3: np.ndarray, target_3: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ViewpointConfig:
-    n_samples: int = 600_000  # random Z1 configurations drawn (in chunks)
+    # The views that see past the WidowX into a drawer or crate during the grasp are few from behind
+    # it: on the hardest oracle seeds (doll, toilet paper) 2,400 views solved 19 of 21, 1,200 only 5.
+    n_samples: int = 1_200_000  # random Z1 configurations drawn (in chunks)
     chunk: int = 20_000  # configurations per forward-kinematics call
-    max_views: int = 1200  # library size after thinning
+    max_views: int = 2400  # library size after thinning
     max_offaxis_deg: float = 18.0  # the optical axis passes this close to a task target, degrees
     distance_range: tuple[float, float] = (0.12, 0.7)  # camera-to-target distance, metres
     max_roll_deg: float = 35.0  # image roll from level (image down along gravity), degrees
@@ -122,6 +124,7 @@ def _cache_path(task_name: str, cfg: ViewpointConfig) -> Path | None:
         repr(task.fixtures),
         repr(task.object),
         repr(Z1_D435),
+        repr(task.T_marker_z1_base.round(9).tolist()),
         repr(WIDOWX_250S),
     ):
         h.update(part.encode())
@@ -167,7 +170,7 @@ def build_viewpoint_library(task_name: str, cfg: ViewpointConfig = ViewpointConf
     the WidowX at home; then thinned to a spread of positions and viewing directions.
     """
     task = Task(task_name)
-    scene = SimScene(task.fixtures, (task.object.model,))
+    scene = SimScene(task.fixtures, (task.object.model,), T_marker_z1_base=task.T_marker_z1_base)
     kin = RobotKinematics(Z1_D435)
     rng = np.random.default_rng(cfg.seed)
     targets = task_targets(task, cfg.n_carry_targets)

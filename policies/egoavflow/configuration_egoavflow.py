@@ -256,8 +256,11 @@ def drop_unused_video_features(dataset: Any) -> list[str]:
 
 def _install_video_free_training_datasets() -> None:
     """Wrap ``lerobot.datasets.factory.make_dataset`` so ``lerobot-train --policy.type=egoavflow`` reads
-    no video (LeRobot has no option to leave video features out). Other policies are unaffected."""
+    no video (LeRobot has no option to leave video features out) and serves its items from memory
+    (:mod:`.frame_cache`). Other policies are unaffected."""
     import lerobot.datasets.factory as factory
+
+    from .frame_cache import cache_frames
 
     if getattr(factory.make_dataset, "_egoavflow_video_free", False):
         return
@@ -268,6 +271,7 @@ def _install_video_free_training_datasets() -> None:
         dataset = make_dataset(cfg)
         if isinstance(getattr(cfg, "trainable_config", None), EgoAVFlowConfig):
             drop_unused_video_features(dataset)
+            dataset = cache_frames(dataset)
         return dataset
 
     make_dataset_without_unused_video._egoavflow_video_free = True
