@@ -93,15 +93,12 @@ def world_mesh(model: mujoco.MjModel, data: mujoco.MjData, geoms: list[int]) -> 
 
 
 def static_scene_mesh(env) -> trimesh.Trimesh:
-    """The env's static scene (table, board, fixtures: geom group ``GROUP_SCENE``) in the marker frame."""
-    from lerobot_egoavflow.sim.scene import GROUP_SCENE, T_MARKER_WORLD
+    """The env's static scene (table, board, riser, fixtures) in the marker frame: the scene module's
+    mesh of the env's task, the sampler's ``M^e``."""
+    from lerobot_egoavflow.sim import scene
 
-    model = env.scene.model
-    data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)
-    mesh = world_mesh(model, data, geoms_in_groups(model, (GROUP_SCENE,)))
-    mesh.apply_transform(T_MARKER_WORLD)
-    return mesh
+    task = env.task_spec
+    return scene.static_scene_mesh(task.fixtures, env.scene.config, task.T_marker_z1_base)
 
 
 # ---------------------------------------------------------------------------------------------- geometry

@@ -9,7 +9,6 @@ import math
 import matplotlib.image
 import numpy as np
 import pytest
-import torch
 
 from lerobot_egoavflow import benchmark
 from lerobot_egoavflow.benchmark import (
@@ -33,12 +32,7 @@ from lerobot_egoavflow.coverage import (
 TASK = "spray"
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 # ---------------------------------------------------------------------------------------------- coverage

@@ -31,12 +31,7 @@ N_POINTS = 6
 TINY = {"preset": "small", "hidden_dim": 32, "num_heads": 2, "device": "cpu"}
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import matplotlib.image
 import mujoco
 import numpy as np
 import pytest
-import torch
 from lerobot.configs import FeatureType, PolicyFeature
 
 from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
@@ -22,12 +21,7 @@ from lerobot_egoavflow.viz import frustum_segments, geom_mesh, main, reward_colo
 TASK = "spray"
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,13 @@
+"""Shared fixtures."""
+
+import pytest
+import torch
+
+
+@pytest.fixture
+def single_thread():
+    """One torch intra-op thread for the test (small tensors on a shared 2-core machine), restored after."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
