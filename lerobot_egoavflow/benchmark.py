@@ -70,6 +70,8 @@ class BenchmarkConfig:
     device: str = "auto"  # "auto" (cuda if available), "cpu" or "cuda", for training and evaluation
     n_episodes: int = 25  # evaluation episodes per task and method (paper: 25)
     episode_length: int = 80  # control steps before an episode is cut (20 s at 4 Hz)
+    start_pose: str = "demonstrations"  # WidowX start: nearest to a typical first hand pose, or "home"
+    fit_samples: int = 100  # training frames pi_r's plans are checked against (training_fit)
     n_calibration: int = 10  # calibration seeds for the best fixed view
     coverage_views: str = "library"  # fixed views of the coverage analysis: "library" or "ring"
     coverage_points: str = "object"  # query points coverage counts: "object" or "all"
@@ -80,6 +82,8 @@ class BenchmarkConfig:
         bad = [t for t in self.tasks if t not in TASK_NAMES]
         if bad:
             raise ValueError(f"--tasks: unknown task(s) {bad}; choose from {list(TASK_NAMES)}")
+        if self.start_pose not in ("demonstrations", "home"):
+            raise ValueError(f"start_pose must be 'demonstrations' or 'home', got {self.start_pose!r}")
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise ValueError(f"--methods: unknown method(s) {bad}; choose from {list(METHODS)}")
@@ -124,6 +128,7 @@ def quick_config(tasks: tuple[str, ...] = ("spray",)) -> BenchmarkConfig:
         episode_length=14,
         n_calibration=1,
         coverage_max_views=60,
+        fit_samples=10,
         quick=True,
     )
 
@@ -438,9 +443,11 @@ class PolicyRunner:
                 on_step(t + 1, obs, info, plan, replanned)
             if terminated or truncated:
                 break
-        return episode_record(
+        record = episode_record(
             env.task, method, seed, info, steps, replans, time.perf_counter() - t0, fixed_view
         )
+        record["in_view_threshold"] = float(env.params.min_visible_fraction)
+        return record
 
 
 def plan_record(plan, t: int) -> dict:
@@ -493,6 +500,7 @@ def episode_record(task, method, seed, info, steps, replans, wall_s, fixed_view)
         "seed": seed,
         "fixed_view": fixed_view,
         "success": bool(info["is_success"]),
+        "task_achieved": bool(info["task_achieved"]),  # placed, whatever the visibility
         "failure": str(info["failure"]),
         "steps": len(steps),
         "r_vis_mean": float(info["r_vis_mean"]),
@@ -517,6 +525,100 @@ def read_records(path: Path) -> list[dict]:
         except json.JSONDecodeError:
             continue
     return records
+
+
+def demonstration_start_pose(dataset_root: Path, repo_id: str) -> tuple[np.ndarray, int]:
+    """A typical first gripper pose of the demonstrations: the first ``observation.state`` (10-D,
+    marker frame) of the episode whose first position is nearest the per-axis median of all first
+    positions (a real pose, so its rotation is a valid one), and that episode's index."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_egoavflow.features import STATE
+
+    dataset = LeRobotDataset(repo_id, root=dataset_root)
+    starts = np.asarray(dataset.meta.episodes["dataset_from_index"], dtype=int)
+    states = np.stack([np.asarray(dataset.hf_dataset[int(i)][STATE], dtype=np.float64) for i in starts])
+    k = int(np.argmin(np.linalg.norm(states[:, :3] - np.median(states[:, :3], axis=0), axis=1)))
+    return states[k], int(dataset.meta.episodes["episode_index"][k])
+
+
+def stage_start_pose(task: str, dataset: Path, config: BenchmarkConfig, state: TaskState) -> list | None:
+    """Stage 4a: where the WidowX starts every evaluation episode (``None``: its home configuration)."""
+    if config.start_pose == "home":
+        return None
+    if not state.done("start_pose"):
+        pose, episode = demonstration_start_pose(dataset, f"egoavflow/sim_{task}")
+        state.mark("start_pose", {"gripper_pose": pose.tolist(), "episode": episode})
+    return state.data["start_pose"]["gripper_pose"]
+
+
+def training_fit(runner: PolicyRunner, dataset_root: Path, repo_id: str, max_samples: int = 100) -> dict:
+    """How closely pi_r's sampled gripper plans reproduce its own training demonstrations.
+
+    Evidence for the failure breakdown: a policy that cannot replay its training data will not grasp.
+    On up to ``max_samples`` evenly spaced training frames, one seeded plan each (``predict_action_chunk``
+    with the prior view sampler; only pi_r's part is scored) against the demonstrated chunk:
+    mean position error over the chunk and at its first step, and at the first closing step of chunks
+    that start open (the grasp moment, against the env's 2 cm grasp tolerance). Baselines: the
+    dataset's mean position (an unconditioned model) and holding the current pose.
+    """
+    import torch
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_egoavflow.features import ACTION, STATE
+
+    policy, cfg = runner.policy, runner.policy.config
+    meta = LeRobotDataset(repo_id, root=dataset_root).meta
+    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    indices = np.unique(np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int))
+    view_sampling, cfg.view_sampling = cfg.view_sampling, "prior"
+    chunk, first, grasp, mean_base, hold_base = [], [], [], [], []
+    mean_position = np.asarray(meta.stats[ACTION]["mean"], dtype=np.float64)[:3]
+    try:
+        for i in indices:
+            item = dataset[int(i)]
+            batch = {k: v[None] for k, v in item.items() if isinstance(v, torch.Tensor)}
+            batch["task"] = [item["task"]]
+            policy.reset()
+            with torch.no_grad():
+                policy.predict_action_chunk(runner.preprocessor(batch), torch.Generator().manual_seed(int(i)))
+            plan_t3 = policy.last_plan.actions[0, :, :3].double().cpu().numpy()
+            truth = item[ACTION].double().numpy()
+            err_t = np.linalg.norm(plan_t3 - truth[:, :3], axis=1)
+            chunk.append(err_t.mean())
+            first.append(err_t[0])
+            mean_base.append(np.linalg.norm(truth[:, :3] - mean_position, axis=1).mean())
+            hold_base.append(
+                np.linalg.norm(truth[:, :3] - item[STATE][-1, :3].double().numpy(), axis=1).mean()
+            )
+            closing = np.flatnonzero(truth[:, 9] > 0.5)
+            if truth[0, 9] < 0.5 and len(closing):
+                grasp.append(err_t[closing[0]])
+    finally:
+        cfg.view_sampling = view_sampling
+        policy.reset()
+    return {
+        "samples": len(indices),
+        "chunk_error_m": float(np.mean(chunk)),
+        "first_step_error_m": float(np.mean(first)),
+        "grasp_moments": len(grasp),
+        "grasp_error_median_m": float(np.median(grasp)) if grasp else None,
+        "grasp_within_2cm": float(np.mean(np.asarray(grasp) < 0.02)) if grasp else None,
+        "mean_position_baseline_m": float(np.mean(mean_base)),
+        "hold_pose_baseline_m": float(np.mean(hold_base)),
+    }
+
+
+def stage_fit(
+    runner: PolicyRunner, task: str, dataset: Path, config: BenchmarkConfig, state: TaskState
+) -> dict:
+    """Stage 4b: :func:`training_fit` of the trained policy (seconds), recorded in ``state.json``."""
+    if state.done("fit"):
+        return state.data["fit"]
+    fit = training_fit(runner, dataset, f"egoavflow/sim_{task}", max_samples=config.fit_samples)
+    state.mark("fit", fit)
+    return fit
 
 
 def stage_eval(
@@ -574,6 +676,16 @@ def summarize_method(records: list[dict]) -> dict:
         "r_vis_mean": r_vis,
         "r_vis_se": r_vis_se,
         "min_visible_fraction_mean": mean_of([r["min_visible_fraction"] for r in records]),
+        # The manipulation alone (object placed, visibility aside) and the share of steps that kept
+        # the object in view: how far each method got towards a success.
+        "task_achieved": sum(bool(r.get("task_achieved", False)) for r in records),
+        "steps_in_view_share": mean_of(
+            [
+                np.mean(np.asarray(r["visible_fraction"]) >= r["in_view_threshold"])
+                for r in records
+                if r["visible_fraction"]
+            ]
+        ),
         "failures": failures,
         "camera_unreachable_share": mean_of([r["camera_unreachable_share"] for r in records]),
         "replans": len(replans),
@@ -651,6 +763,20 @@ def markdown_tables(results: dict) -> str:
     if "egoavflow" in methods and len(methods) > 1:
         ratios = [_fmt_ratio(results["tasks"][t]["ratio_to_second_best"]) for t in tasks]
         lines.append("| ratio to second best | " + " | ".join(f"({r})" for r in ratios) + " |\n")
+    lines += [
+        "\n### Object placed, visibility aside (and the share of steps with the object in view)\n",
+        head,
+        rule,
+    ]
+    for m in methods:
+        cells = []
+        for t in tasks:
+            s = results["tasks"][t]["methods"][m]
+            share = s.get("steps_in_view_share")
+            cells.append(
+                f"{s.get('task_achieved', 0)}/{s['episodes']} ({'n/a' if share is None else f'{share:.0%}'})"
+            )
+        lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(cells) + " |\n")
     lines += ["\n### Mean R_vis per episode (± 1 standard error)\n", head, rule]
     for m in methods:
         per_task = [results["tasks"][t]["methods"][m] for t in tasks]
@@ -701,6 +827,21 @@ def markdown_tables(results: dict) -> str:
                 f"{_f(e['realised_r_vis_per_replan'])} | {_f(sv.get('candidate_reward_spread'))} | "
                 f"{_f(e['flow_error_m'])} / {_f(h.get('flow_error_m'))} | "
                 f"{_f(e['camera_unreachable_share'])} / {_f(h.get('camera_unreachable_share'))} |\n"
+            )
+    lines += [
+        "\n### pi_r on its own training demonstrations (metres; the env grasps within 2 cm)\n",
+        "| Task | samples | chunk error | first step | grasp moment (median) | grasps within 2 cm | "
+        "baseline: mean position | baseline: hold the pose |\n",
+        "|---|---|---|---|---|---|---|---|\n",
+    ]
+    for t in tasks:
+        f = results["tasks"][t].get("fit")
+        if f:
+            lines.append(
+                f"| {TASK_LABELS[t]} | {f['samples']} | {_f(f['chunk_error_m'])} | "
+                f"{_f(f['first_step_error_m'])} | "
+                f"{_f(f['grasp_error_median_m'])} | {_f(f['grasp_within_2cm'])} | "
+                f"{_f(f['mean_position_baseline_m'])} | {_f(f['hold_pose_baseline_m'])} |\n"
             )
     return "".join(lines)
 
@@ -852,9 +993,10 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
         coverage_summary = stage_coverage(env, task_dir, config, state)
         fixed = stage_fixed_view(env, config, state)
         say(f"[{task}] 5/5 evaluation: {', '.join(METHOD_LABELS[m] for m in config.methods)}")
-        if config.episode_length != env._max_episode_steps:
-            env = EgoAVFlowEnv(task, pixels=False, episode_length=config.episode_length)
+        start = stage_start_pose(task, dataset, config, state)
+        env = EgoAVFlowEnv(task, pixels=False, episode_length=config.episode_length, wx_start_pose=start)
         runner = PolicyRunner(model, env, device=device)
+        fit = stage_fit(runner, task, dataset, config, state)
         method_results = {}
         for m in config.methods:
             records = stage_eval(runner, task_dir, m, config, fixed["view"])
@@ -865,7 +1007,9 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
             "coverage_png": f"{task}/coverage.png",
             "coverage_npz": f"{task}/coverage.npz",
             "best_fixed_view": fixed,
-            "stages": {k: v for k, v in state.data.items() if k != "fixed_view"},
+            "stages": {k: v for k, v in state.data.items() if k not in ("fixed_view", "fit", "start_pose")},
+            "start_pose": state.data.get("start_pose"),
+            "fit": fit,
             "methods": method_results,
             "ratio_to_second_best": success_ratio(successes),
         }
@@ -922,6 +1066,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--calibration", type=int, help=f"best-fixed-view calibration seeds (default {d.n_calibration})"
     )
+    p.add_argument(
+        "--start-pose",
+        choices=["demonstrations", "home"],
+        help=f"where the WidowX starts each evaluation episode (default {d.start_pose})",
+    )
     p.add_argument("--coverage-views", choices=["library", "ring"], help=f"default {d.coverage_views}")
     p.add_argument("--coverage-points", choices=["object", "all"], help=f"default {d.coverage_points}")
     return p
@@ -943,6 +1092,7 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         "device": args.device,
         "n_episodes": args.episodes,
         "episode_length": args.episode_length,
+        "start_pose": args.start_pose,
         "n_calibration": args.calibration,
         "coverage_views": args.coverage_views,
         "coverage_points": args.coverage_points,

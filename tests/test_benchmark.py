@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from types import SimpleNamespace
 
 import matplotlib.image
 import numpy as np
@@ -28,6 +29,7 @@ from lerobot_egoavflow.coverage import (
     views_by_coverage,
     visible_share,
 )
+from lerobot_egoavflow.features import ACTION, STATE
 
 TASK = "spray"
 
@@ -112,13 +114,16 @@ def test_mean_and_standard_error():
     assert mean_and_se([0.3]) == (0.3, 0.0)
 
 
-def _record(seed, success, failure, r_vis, replans=()):
+def _record(seed, success, failure, r_vis, replans=(), visible=(0.5,)):
     return {
         "seed": seed,
         "success": success,
+        "task_achieved": success or failure == "out_of_view",
         "failure": failure,
         "r_vis_mean": r_vis,
-        "min_visible_fraction": 0.5,
+        "min_visible_fraction": min(visible),
+        "visible_fraction": list(visible),
+        "in_view_threshold": 0.7,
         "camera_unreachable_share": 0.0,
         "wall_s": 2.0,
         "replans": list(replans),
@@ -135,8 +140,8 @@ def test_summarize_method_counts_and_averages():
         "flow_error_m": 0.02,
     }
     records = [
-        _record(0, True, "none", 0.9, [svdd_plan]),
-        _record(1, False, "out_of_view", 0.5, [svdd_plan]),
+        _record(0, True, "none", 0.9, [svdd_plan], visible=(0.75, 1.0)),
+        _record(1, False, "out_of_view", 0.5, [svdd_plan], visible=(1.0, 0.5, 0.7, 0.0)),
         _record(2, False, "grasp_failure", 0.4),
     ]
     s = summarize_method(records)
@@ -147,6 +152,9 @@ def test_summarize_method_counts_and_averages():
     assert s["svdd"]["predicted_r_vis"] == pytest.approx(1.0)
     assert s["replans"] == 2 and s["realised_r_vis_per_replan"] == pytest.approx(0.8)
     assert s["wall_s"] == pytest.approx(6.0)
+    assert s["task_achieved"] == 2
+    # steps with at least 70 % of the object in view (inclusive): 2/2, 2/4, 0/1
+    assert s["steps_in_view_share"] == pytest.approx((1.0 + 0.5 + 0.0) / 3)
 
 
 # ---------------------------------------------------------------------------------------------- --quick
@@ -187,6 +195,7 @@ def test_quick_benchmark_writes_every_output(quick_run):
         for r in records:
             assert r["failure"] in (*FAILURE_CATEGORIES, "none")
             assert r["success"] == (r["failure"] == "none")
+            assert isinstance(r["task_achieved"], bool) and (r["task_achieved"] or not r["success"])
             assert 1 <= r["steps"] <= results["config"]["episode_length"]
             assert len(r["visible_fraction"]) == r["steps"]
             assert r["min_visible_fraction"] == pytest.approx(min(r["visible_fraction"]), abs=1e-3)
@@ -209,6 +218,51 @@ def test_quick_benchmark_writes_every_output(quick_run):
         assert f"{s['successes']}/{s['episodes']}" in md
         assert f"{s['r_vis_mean']:.3f} ± {s['r_vis_se']:.3f}" in md
     assert "ratio to second best" in md and "Grasping failure" in md and "Out-of-viewpoint" in md
+    fit = task["fit"]
+    assert fit["samples"] >= 1 and fit["chunk_error_m"] >= 0 and fit["mean_position_baseline_m"] > 0
+    assert "Object placed, visibility aside" in md
+    assert len(task["start_pose"]["gripper_pose"]) == 10  # the demonstrations' typical start
+    assert "pi_r on its own training demonstrations" in md and f"{fit['chunk_error_m']:.3f}" in md
+
+
+class _ReplayPolicy:
+    """A stand-in for the trained policy: its plan is the demonstrated chunk itself, or the current
+    pose held, so :func:`benchmark.training_fit` has known answers."""
+
+    def __init__(self, hold: bool):
+        self.hold = hold
+        self.config = SimpleNamespace(n_obs_steps=3, horizon=24, view_sampling="svdd")
+        self.last_plan = None
+
+    def reset(self):
+        pass
+
+    def predict_action_chunk(self, batch, generator):
+        action = batch[ACTION][0]
+        if self.hold:
+            action = batch[STATE][0, self.config.n_obs_steps - 1].expand(len(action), -1)
+        self.last_plan = SimpleNamespace(actions=action[None])
+
+
+@pytest.mark.parametrize("hold", [False, True])
+def test_training_fit_has_known_answers(quick_run, hold):
+    import lerobot_egoavflow.policies.egoavflow as egoavflow_policies
+
+    cfg = egoavflow_policies.EgoAVFlowConfig(preset="small")
+    runner = SimpleNamespace(policy=_ReplayPolicy(hold), preprocessor=lambda batch: batch)
+    runner.policy.config.observation_delta_indices = cfg.observation_delta_indices
+    runner.policy.config.action_delta_indices = cfg.action_delta_indices
+    runner.policy.config.reward_delta_indices = None
+    dataset = quick_run / TASK / "dataset"
+    fit = benchmark.training_fit(runner, dataset, f"egoavflow/sim_{TASK}", max_samples=20)
+    assert runner.policy.config.view_sampling == "svdd"  # restored
+    if hold:
+        assert fit["chunk_error_m"] == pytest.approx(fit["hold_pose_baseline_m"], rel=1e-9)
+        assert fit["chunk_error_m"] > 0
+    else:
+        assert fit["chunk_error_m"] == 0 and fit["first_step_error_m"] == 0
+        assert fit["grasp_within_2cm"] in (None, 1.0)
+    assert fit["mean_position_baseline_m"] > 0 and fit["samples"] >= 1
 
 
 def test_quick_coverage_is_consistent_with_the_raw_visibility(quick_run):

@@ -84,7 +84,7 @@ def test_config_defaults_follow_the_paper_and_public_code():
     assert (cfg.num_train_timesteps, cfg.beta_schedule, cfg.prediction_type) == (
         100,
         "squaredcos_cap_v2",
-        "epsilon",
+        "sample",
     )
     assert cfg.num_inference_steps == 10 and cfg.view_sampling == "svdd" and not cfg.relative_actions
     assert (cfg.num_candidates, cfg.svdd_eta, cfg.svdd_alpha) == (10, 1.0, 0.0)
@@ -93,6 +93,8 @@ def test_config_defaults_follow_the_paper_and_public_code():
     assert (sched.name, sched.num_warmup_steps) == ("cosine", 500)
     small = EgoAVFlowConfig(preset="small")
     assert (small.hidden_dim, small.num_layers, small.num_heads) == configuration.MODEL_PRESETS["small"]
+    assert small.get_optimizer_preset().lr == 1e-3
+    assert EgoAVFlowConfig(preset="small", optimizer_lr=3e-4).get_optimizer_preset().lr == 3e-4
     assert EgoAVFlowConfig(preset="small", hidden_dim=48).hidden_dim == 48
 
 

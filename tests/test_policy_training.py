@@ -1,7 +1,9 @@
-"""Acceptance: the small preset learns the synthetic dataset (each model's loss halves within 300 steps)."""
+"""Acceptance: the small preset learns the synthetic dataset (losses halve, sampled chunks match it)."""
 
 from __future__ import annotations
 
+import numpy as np
+import pytest
 import torch
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -14,11 +16,14 @@ from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
 KEYS = (STATE, FLOW, CAMERA_POSE, ACTION)
 
 
-def test_small_preset_loss_halves_within_300_steps(tmp_path):
+@pytest.fixture(scope="module")
+def trained_small_policy(tmp_path_factory):
+    """The small preset trained 300 steps on the synthetic dataset, with its held-out losses before and
+    after, and the preprocessed training bank (one core, the same seeds every run)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        root = tmp_path / "dataset"
+        root = tmp_path_factory.mktemp("policy-training") / "dataset"
         make_policy_dataset(root, n_episodes=4, n_frames=40, seed=1)
         # The small preset with its width halved (32) to keep the test short on one core.
         cfg = EgoAVFlowConfig(preset="small", hidden_dim=32, num_heads=2, device="cpu", use_ema=False)
@@ -38,7 +43,7 @@ def test_small_preset_loss_halves_within_300_steps(tmp_path):
                 return policy.forward(held)[1]
 
         initial = held_out_losses()
-        # A short run: AdamW at 1e-3 without warm-up (the preset's 1e-4 / 500 warm-up suits long runs).
+        # A short run: AdamW at 1e-3 (the small preset's rate) without warm-up.
         optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3, weight_decay=1e-2)
         generator = torch.Generator().manual_seed(0)
         for _ in range(300):
@@ -48,12 +53,43 @@ def test_small_preset_loss_halves_within_300_steps(tmp_path):
             loss.backward()
             optimizer.step()
         final = held_out_losses()
-        figures = {k: f"{initial[k]:.3f} -> {final[k]:.3f} ({final[k] / initial[k]:.0%})" for k in initial}
-        print("EgoAVFlow small preset, 300 steps:", figures)
-        for key in ("loss_robot", "loss_flow", "loss_view"):
-            assert final[key] < 0.5 * initial[key], figures
+        policy.eval()
+        yield {"policy": policy, "bank": bank, "samples": samples, "initial": initial, "final": final}
     finally:
         torch.set_num_threads(threads)
+
+
+def test_small_preset_loss_halves_within_300_steps(trained_small_policy):
+    initial, final = trained_small_policy["initial"], trained_small_policy["final"]
+    figures = {k: f"{initial[k]:.3f} -> {final[k]:.3f} ({final[k] / initial[k]:.0%})" for k in initial}
+    print("EgoAVFlow small preset, 300 steps:", figures)
+    for key in ("loss_robot", "loss_flow", "loss_view"):
+        assert final[key] < 0.5 * initial[key], figures
+
+
+def test_sampled_chunks_reproduce_the_training_trajectories(trained_small_policy):
+    """What the policy executes: DDIM samples of pi_r, not the loss, must match the demonstrations.
+
+    Baseline: the dataset's mean gripper position (what an unconditioned model would output). With
+    epsilon prediction the same 300 steps sample chunks 1.7x worse than that baseline (x0 is read
+    off the epsilon output, amplified ~7x at the first DDIM step of squaredcos_cap_v2); with x0
+    prediction they are ~0.1x of it. Position errors are in metres, averaged over the 24-step chunk.
+    """
+    policy, bank, samples = (trained_small_policy[k] for k in ("policy", "bank", "samples"))
+    truth_bt3 = samples[ACTION][:, :, :3].numpy()
+    mean_baseline = np.linalg.norm(truth_bt3 - truth_bt3.reshape(-1, 3).mean(0), axis=-1).mean()
+    errors = []
+    with torch.no_grad():
+        for i in range(0, len(truth_bt3), 7):
+            policy.reset()
+            policy.predict_action_chunk(
+                {k: bank[k][i : i + 1] for k in KEYS if k != ACTION}, torch.Generator().manual_seed(0)
+            )
+            plan_t3 = policy.last_plan.actions[0, :, :3].numpy()
+            errors.append(np.linalg.norm(plan_t3 - truth_bt3[i], axis=-1).mean())
+    error = float(np.mean(errors))
+    print(f"pi_r chunk error {error:.4f} m, dataset-mean baseline {mean_baseline:.4f} m")
+    assert error < 0.3 * mean_baseline
 
 
 def test_frame_cache_serves_exactly_lerobots_items(tmp_path):

@@ -241,3 +241,27 @@ def test_depth_observation_reaches_the_dataset_depth_key():
         assert float(out[feat.DEPTH].max()) > 0.1  # metres
     finally:
         e.close()
+
+
+def test_arm_starts_at_the_reachable_pose_given_as_start_pose(env):
+    """``wx_start_pose``: a pose the WidowX can reach (posed here by forward kinematics from known
+    joints) is where every episode starts; an unreachable one gives the nearest reachable start."""
+    sc = env.scene
+    q_known = np.array([0.3, -0.3, 0.4, 0.2, 0.6, -0.2])
+    sc.set_arm_qpos(env.wx, q_known, 0.03)
+    mujoco.mj_kinematics(sc.model, sc.data)
+    T_marker_gripper = T_MARKER_WORLD @ sc.body_pose(env.wx.tool_body) @ T_TOOL_GRIPPER
+    pose = gripper_pose10_from_transform(T_marker_gripper, 1.0)
+    started = EgoAVFlowEnv("spray", episode_length=4, wx_start_pose=pose, **SMALL)
+    obs, _ = started.reset(seed=0)
+    assert np.linalg.norm(obs["agent_pos"][:3] - pose[:3]) < 0.005
+    np.testing.assert_allclose(obs["agent_pos"][3:9], pose[3:9], atol=0.02)
+    assert obs["agent_pos"][9] == 0.0  # the gripper starts open whatever the pose's gripper value
+    far = pose.copy()
+    far[:3] = [0.078, -0.9, -0.2]  # 0.7 m behind the WidowX's base: out of reach
+    q_far = started.wx_start_from_pose(far)
+    lower, upper = started.wx.config.lower, started.wx.config.upper
+    assert np.all(q_far >= lower) and np.all(q_far <= upper)
+    with pytest.raises(ValueError, match="wx_start_pose must be 10 finite numbers"):
+        EgoAVFlowEnv("spray", episode_length=4, wx_start_pose=[0.0] * 9, **SMALL)
+    started.close()

@@ -82,6 +82,9 @@ class EgoAVFlowEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     # Object query points that must be visible at every step for a success (paper section V-A's 0.7).
     min_visible_fraction: float = 0.7
+    # Marker-frame gripper pose (10-D) the WidowX starts nearest to; None: its home configuration.
+    # egoavflow-benchmark passes a typical first hand pose of the training demonstrations.
+    wx_start_pose: list[float] | None = None
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -130,6 +133,7 @@ class EgoAVFlowEnvConfig(EnvConfig):
             "depth": self.depth,
             "pixels": self.pixels,
             "min_visible_fraction": self.min_visible_fraction,
+            "wx_start_pose": self.wx_start_pose,
         }
 
     def get_env_processors(self):

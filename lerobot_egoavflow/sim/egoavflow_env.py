@@ -39,6 +39,7 @@ threshold at some step), ``object_pose_failure`` (seen throughout, not placed), 
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
@@ -147,6 +148,7 @@ class EgoAVFlowEnv(gym.Env):
         params: EnvParams | None = None,
         pixels: bool = True,
         min_visible_fraction: float | None = None,
+        wx_start_pose: Sequence[float] | None = None,
     ):
         if task not in TASK_NAMES:
             raise ValueError(f"EgoAVFlowEnv: unknown task {task!r}; choose one of {list(TASK_NAMES)}")
@@ -170,6 +172,9 @@ class EgoAVFlowEnv(gym.Env):
         self.z1: ArmHandle = self.scene.z1
         self.wx_ik = ArmIK(WIDOWX_250S)
         self.z1_ik = ArmIK(Z1_D435)
+        self.wx_start_qpos = WIDOWX_250S.home.copy()
+        if wx_start_pose is not None:
+            self.wx_start_qpos = self.wx_start_from_pose(wx_start_pose)
         self.library = viewpoint_library(task)
         self.z1_start_qpos = self.library.q_z1[self.library.start_view]
 
@@ -224,7 +229,7 @@ class EgoAVFlowEnv(gym.Env):
     # ------------------------------------------------------------------ episode state
     def _reset_state(self) -> None:
         self._step_count = 0
-        self._wx_target = WIDOWX_250S.home.copy()
+        self._wx_target = self.wx_start_qpos.copy()
         self._z1_target = self.z1_start_qpos.copy()
         self._gripper_closed = 0.0
         self._held_points = np.zeros((self.task_spec.n_points, 3))
@@ -244,6 +249,10 @@ class EgoAVFlowEnv(gym.Env):
         sc = self.scene
         sc.reset()
         T_obj = self.task_spec.sample_start(self.np_random)
+        if "wx_qpos" in options:
+            self._wx_target = np.clip(
+                np.asarray(options["wx_qpos"], dtype=np.float64), WIDOWX_250S.lower, WIDOWX_250S.upper
+            )
         if "z1_qpos" in options:
             self._z1_target = np.clip(
                 np.asarray(options["z1_qpos"], dtype=np.float64), Z1_D435.lower, Z1_D435.upper
@@ -328,6 +337,22 @@ class EgoAVFlowEnv(gym.Env):
         q, converged, pos_err = solver.solve(invert_transform(arm.T_marker_base) @ T_marker_link, q_prev)
         step = arm.config.max_joint_step()
         return q_prev + np.clip(q - q_prev, -step, step), not converged, pos_err
+
+    def wx_start_from_pose(self, gripper_pose10: Sequence[float]) -> np.ndarray:
+        """The WidowX configuration nearest to a marker-frame gripper pose (10-D; its gripper value is
+        ignored), by the env's IK from the home configuration: where an episode starts the arm.
+
+        A policy trained on human demonstrations has seen gripper states only where the demonstrators'
+        hands were; the benchmark starts the robot at the reachable pose nearest to a typical first
+        hand pose of its training set (``docs/simulation.md``, "Start pose").
+        """
+        pose = np.asarray(gripper_pose10, dtype=np.float64).reshape(-1)
+        if pose.shape != (10,) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"EgoAVFlowEnv: wx_start_pose must be 10 finite numbers, got {np.shape(pose)}")
+        T_marker_gripper, _ = gripper_pose10_to_transform(pose)
+        T_marker_tool = T_marker_gripper @ invert_transform(T_TOOL_GRIPPER)
+        q, _, _ = self.wx_ik.solve(invert_transform(self.wx.T_marker_base) @ T_marker_tool, WIDOWX_250S.home)
+        return np.clip(q, WIDOWX_250S.lower, WIDOWX_250S.upper)
 
     def _update_grasp(self, closed: float) -> None:
         sc, p = self.scene, self.params
@@ -439,6 +464,7 @@ class EgoAVFlowEnv(gym.Env):
             "gripper_ik_error": 0.0,
             "camera_ik_error": 0.0,
             "at_goal": False,
+            "task_achieved": bool(self._achieved),
         }
         info.update(extra)
         return info

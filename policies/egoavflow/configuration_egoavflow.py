@@ -25,6 +25,9 @@ logger = logging.getLogger(__name__)
 # Transformer width, depth and heads per preset: "default" is the public EgoAVFlow code's size,
 # "small" trains in minutes on a laptop CPU.
 MODEL_PRESETS: dict[str, tuple[int, int, int]] = {"default": (512, 12, 16), "small": (64, 4, 4)}
+# AdamW learning rate per preset: the public code's 1e-4 for its size; the small preset, trained for a
+# few thousand steps on a CPU, fits its demonstrations far better at 1e-3 (docs/policy.md, "Training").
+PRESET_LR: dict[str, float] = {"default": 1e-4, "small": 1e-3}
 # Condition token groups of the largest model (f: flow, proprioception, viewpoint, future actions);
 # every group must be cross-attended by at least one layer.
 MAX_CONDITION_GROUPS = 4
@@ -69,7 +72,7 @@ class EgoAVFlowConfig(PreTrainedConfig):
     beta_schedule: str = "squaredcos_cap_v2"  # DDPM beta schedule
     beta_start: float = 1e-4  # first beta (linear schedules only)
     beta_end: float = 0.02  # last beta (linear schedules only)
-    prediction_type: str = "epsilon"  # what the networks predict: "epsilon" or "sample"
+    prediction_type: str = "sample"  # network output: "sample" (x0, as RDT) or "epsilon" (the public code)
     clip_sample: bool = False  # clip x0 while sampling (off: mean-std data is not bounded to [-1, 1])
     clip_sample_range: float = 1.0  # clipping range when clip_sample is on
     num_inference_steps: int = 10  # K, DDIM steps per sample
@@ -117,7 +120,7 @@ class EgoAVFlowConfig(PreTrainedConfig):
     ema_max_decay: float = 0.9999  # upper bound of the decay
 
     # Training presets (public code: AdamW 1e-4, weight decay 1e-2, cosine with 500 warm-up steps).
-    optimizer_lr: float = 1e-4  # AdamW learning rate
+    optimizer_lr: float | None = None  # AdamW learning rate; None takes it from the preset (PRESET_LR)
     optimizer_betas: tuple = (0.95, 0.999)  # AdamW betas
     optimizer_eps: float = 1e-8  # AdamW epsilon
     optimizer_weight_decay: float = 1e-2  # AdamW weight decay
@@ -133,6 +136,7 @@ class EgoAVFlowConfig(PreTrainedConfig):
         self.hidden_dim = hidden if self.hidden_dim is None else self.hidden_dim
         self.num_layers = layers if self.num_layers is None else self.num_layers
         self.num_heads = heads if self.num_heads is None else self.num_heads
+        self.optimizer_lr = PRESET_LR[self.preset] if self.optimizer_lr is None else self.optimizer_lr
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps
         self._check_values()

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from .configuration_egoavflow import EgoAVFlowConfig
 
-# denoiser(x_nTD, t_n) -> model output (epsilon) for n noisy sequences at timesteps t_n.
+# denoiser(x_nTD, t_n) -> model output (x0 or epsilon, per prediction_type) for n noisy sequences at t_n.
 Denoiser = Callable[[Tensor, Tensor], Tensor]
 
 
