@@ -589,9 +589,8 @@ def training_fit(runner: PolicyRunner, dataset_root: Path, repo_id: str, max_sam
             chunk.append(err_t.mean())
             first.append(err_t[0])
             mean_base.append(np.linalg.norm(truth[:, :3] - mean_position, axis=1).mean())
-            hold_base.append(
-                np.linalg.norm(truth[:, :3] - item[STATE][-1, :3].double().numpy(), axis=1).mean()
-            )
+            current = item[STATE][cfg.n_obs_steps - 1, :3].double().numpy()  # window: t-h+1 .. t+T
+            hold_base.append(np.linalg.norm(truth[:, :3] - current, axis=1).mean())
             closing = np.flatnonzero(truth[:, 9] > 0.5)
             if truth[0, 9] < 0.5 and len(closing):
                 grasp.append(err_t[closing[0]])

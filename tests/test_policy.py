@@ -399,7 +399,11 @@ def test_svdd_mode_prefers_high_reward_viewpoints_and_keeps_candidates():
     for seed in range(3):
         rewards = {}
         for mode in ("prior", "svdd"):
-            cfg = features_config(view_sampling=mode, ddim_eta=1.0, inpaint_first_pose=False)
+            # Untrained x0 networks (zero-initialised output) return the mean for every candidate;
+            # epsilon prediction keeps an untrained policy's candidates apart.
+            cfg = features_config(
+                view_sampling=mode, ddim_eta=1.0, inpaint_first_pose=False, prediction_type="epsilon"
+            )
             torch.manual_seed(seed)
             policy = EgoAVFlowPolicy(cfg).eval()
             policy.view_reward_builder = _target_reward(target)
@@ -536,7 +540,10 @@ def test_svdd_replans_reuse_the_scene_bvh_and_warm_start_ik(dataset_root):
     pytest.importorskip("lerobot_egoavflow.visibility_reward")
     import trimesh
 
-    policy, pre, _, dataset = dataset_policy(dataset_root, num_candidates=3, num_inference_steps=2)
+    # epsilon: an untrained x0 network plans one constant pose, a degenerate plan for this check
+    policy, pre, _, dataset = dataset_policy(
+        dataset_root, num_candidates=3, num_inference_steps=2, prediction_type="epsilon"
+    )
     policy.eval()
     policy.set_scene_mesh(trimesh.creation.box([0.4, 0.4, 0.02]))
     batch = pre(torch.utils.data.default_collate([dataset[i] for i in (5, 60)]))
