@@ -393,6 +393,23 @@ def _state(
     return json.loads(json.dumps(state))  # tuples -> lists, as they are read back
 
 
+@contextlib.contextmanager
+def _quiet_writer_output():
+    """LeRobot's writer shows a ``datasets`` "Map" bar per episode and SVT-AV1 a banner per video:
+    off while converting (the converter has its own progress bars), restored afterwards."""
+    import datasets
+
+    os.environ.setdefault("SVT_LOG", "1")
+    bars = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()
+    try:
+        yield
+    finally:
+        if bars:
+            datasets.enable_progress_bars()
+
+
+@_quiet_writer_output()
 def write_dataset(
     raw_dir: str | Path,
     repo_id: str,
@@ -411,53 +428,11 @@ def write_dataset(
 
     ``prefetch`` (one worker only): convert the next episode while the current one is encoded.
     """
-    import datasets
+    from lerobot.utils.constants import HF_LEROBOT_HOME
     from tqdm.auto import tqdm
 
     say = log or (lambda msg: tqdm.write(msg))
     t_start = time.perf_counter()
-    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints a banner for every video otherwise
-    bars = datasets.is_progress_bar_enabled()
-    datasets.disable_progress_bars()  # LeRobot's writer shows a "Map" bar per episode otherwise
-    try:
-        return _write_dataset(
-            raw_dir,
-            repo_id,
-            root,
-            options,
-            writer,
-            workers,
-            resume,
-            push_to_hub,
-            private,
-            progress,
-            say,
-            t_start,
-            prefetch,
-        )
-    finally:
-        if bars:
-            datasets.enable_progress_bars()
-
-
-def _write_dataset(
-    raw_dir,
-    repo_id,
-    root,
-    options,
-    writer,
-    workers,
-    resume,
-    push_to_hub,
-    private,
-    progress,
-    say,
-    t_start,
-    prefetch,
-) -> ConversionReport:
-    from lerobot.utils.constants import HF_LEROBOT_HOME
-    from tqdm.auto import tqdm
-
     raw = Path(raw_dir)
     root = Path(root) if root is not None else HF_LEROBOT_HOME / repo_id
     staging = _staging_dir(root)

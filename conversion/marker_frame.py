@@ -32,6 +32,17 @@ class BoardDetection:
     reprojection_px: float  # RMS reprojection error of those corners
 
 
+def _detector_parameters(threshold_windows: tuple[int, int, int]) -> cv2.aruco.DetectorParameters:
+    """ArUco detector parameters with the adaptive-threshold windows (min, max, step) in pixels."""
+    params = cv2.aruco.DetectorParameters()
+    (
+        params.adaptiveThreshWinSizeMin,
+        params.adaptiveThreshWinSizeMax,
+        params.adaptiveThreshWinSizeStep,
+    ) = threshold_windows
+    return params
+
+
 class BoardDetector:
     """ChArUco board detection and pose (``cv2.aruco.CharucoDetector`` + ``solvePnP``).
 
@@ -68,21 +79,11 @@ class BoardDetector:
         # No camera matrix in CharucoParameters: corners are then interpolated by local homographies,
         # as accurate for an undistorted camera and cheaper than the pose-based interpolation.
         params = cv2.aruco.CharucoParameters()
-        self._params = cv2.aruco.DetectorParameters()
-        (
-            self._params.adaptiveThreshWinSizeMin,
-            self._params.adaptiveThreshWinSizeMax,
-            self._params.adaptiveThreshWinSizeStep,
-        ) = threshold_windows
+        self._params = _detector_parameters(threshold_windows)
         self.detector = cv2.aruco.CharucoDetector(self.board, params, self._params)
         # The region search has its own detector: marker size limits are relative to the image's
         # larger side, so they are rescaled per region to stay the whole frame's limits in pixels.
-        self._region_params = cv2.aruco.DetectorParameters()
-        (
-            self._region_params.adaptiveThreshWinSizeMin,
-            self._region_params.adaptiveThreshWinSizeMax,
-            self._region_params.adaptiveThreshWinSizeStep,
-        ) = threshold_windows
+        self._region_params = _detector_parameters(threshold_windows)
         self._region_detector = cv2.aruco.CharucoDetector(self.board, params, self._region_params)
         self.min_corners = min_corners
         self.max_reprojection_px = max_reprojection_px

@@ -113,16 +113,21 @@ def test_hand_depth_alignment_recovers_the_scale():
 # ---------------------------------------------------------------------------------------------- board
 
 
+def _random_board_view(rng, cam, board):
+    """A random head-camera pose looking at the board, and the board drawn from it with pixel noise."""
+    target = np.array([0.078, 0.13, 0.0]) + rng.normal(0, 0.02, 3)
+    eye = np.array([0.08, -0.25, -0.45]) + rng.normal(0, 0.05, 3)
+    T_cam_marker = invert_transform(look_at(eye, target, rng.normal(0, 0.2)))
+    img = draw_board(np.full((cam.height, cam.width, 3), 128, np.uint8), cam, T_cam_marker, board)
+    return T_cam_marker, np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+
+
 def test_board_detection_recovers_the_drawn_pose():
     cam = D435_COLOR
     board = BoardSpec()
     rng = np.random.default_rng(3)
     for _ in range(4):
-        target = np.array([0.078, 0.13, 0.0]) + rng.normal(0, 0.02, 3)
-        eye = np.array([0.08, -0.25, -0.45]) + rng.normal(0, 0.05, 3)
-        T_cam_marker = invert_transform(look_at(eye, target, rng.normal(0, 0.2)))
-        img = draw_board(np.full((cam.height, cam.width, 3), 128, np.uint8), cam, T_cam_marker, board)
-        img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+        T_cam_marker, img = _random_board_view(rng, cam, board)
         det = BoardDetector(board, cam).detect(img)
         assert det is not None and det.n_corners == 8
         assert np.linalg.norm(det.T_cam_marker[:3, 3] - T_cam_marker[:3, 3]) < 0.004
@@ -140,11 +145,7 @@ def test_board_search_near_a_previous_pose_gives_the_whole_frame_pose():
     rng = np.random.default_rng(4)
     detector = BoardDetector(board, cam)
     for _ in range(4):
-        target = np.array([0.078, 0.13, 0.0]) + rng.normal(0, 0.02, 3)
-        eye = np.array([0.08, -0.25, -0.45]) + rng.normal(0, 0.05, 3)
-        T_cam_marker = invert_transform(look_at(eye, target, rng.normal(0, 0.2)))
-        img = draw_board(np.full((cam.height, cam.width, 3), 128, np.uint8), cam, T_cam_marker, board)
-        img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+        T_cam_marker, img = _random_board_view(rng, cam, board)
         whole = detector.detect(img)
         moved = T_cam_marker.copy()
         moved[:3, 3] += [0.01, -0.005, 0.01]  # the board 1 cm off: searched around, found well inside
