@@ -195,9 +195,12 @@ def convert_episode(
     T_marker_cam = alignment.apply(raw.T_world_cam)
     lap("alignment")
 
-    depth_m = raw.depth_m()
+    # The depth is read in the recorder's units where it is sampled: an episode-sized float copy
+    # would cost more than the sampling (memory traffic), and is made only for the depth feature.
     hand_cfg = replace(opts.hand, close_threshold_m=opts.threshold_for(raw))
-    grip = hand_to_gripper(raw.keypoints_3d, raw.hand_valid, depth_m, raw.camera, hand_cfg)
+    grip = hand_to_gripper(
+        raw.keypoints_3d, raw.hand_valid, raw.depth, raw.camera, hand_cfg, float(raw.depth_scale)
+    )
     T_marker_gripper = T_marker_cam @ grip.T_cam_gripper
     # Frames without a hand hold the last detected pose and command (the flow's last-valid rule).
     T_marker_gripper = hold_last_valid(T_marker_gripper.reshape(-1, 1, 16), grip.valid[:, None]).reshape(
@@ -211,12 +214,13 @@ def convert_episode(
     flow_cam = unproject_tracks(
         raw.tracks,
         raw.visibility,
-        depth_m,
+        raw.depth,
         raw.camera,
         opts.depth_window,
         opts.depth_range_m,
         opts.min_valid_fraction,
         opts.same_surface_m,
+        float(raw.depth_scale),
     )
     flow = flow_to_frame(flow_cam, T_marker_cam)
     camera_pose = camera_pose9_from_transform(T_marker_cam)
@@ -249,7 +253,7 @@ def convert_episode(
         T_marker_gripper=T_marker_gripper,
         quality=quality,
         rgb=raw.rgb if opts.keep_rgb else None,
-        depth_m=depth_m if opts.keep_depth else None,
+        depth_m=raw.depth_m() if opts.keep_depth else None,
         timings_s=timings,
     )
 

@@ -58,9 +58,10 @@ class HandToGripperConfig:
 def align_hand_to_depth(
     keypoints_t213: np.ndarray,
     valid_t: np.ndarray,
-    depth_thw_m: np.ndarray,
+    depth_thw: np.ndarray,
     camera: PinholeCamera,
     config: HandToGripperConfig,
+    depth_scale: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rescale each hand about the camera centre so that its keypoints agree with the depth image.
 
@@ -68,11 +69,12 @@ def align_hand_to_depth(
     Only keypoints that the hand itself does not hide (:func:`self_occluded`) are compared: a hidden joint
     reads the finger or palm in front of it, which is always nearer. Returns the corrected keypoints
     ``(T, 21, 3)`` and a ``(T,)`` flag of the aligned frames (other valid frames keep HaMeR's depth).
+    ``depth_thw`` is in units of ``depth_scale`` metres.
     """
     kp = np.asarray(keypoints_t213, dtype=np.float64)
     valid = np.asarray(valid_t, dtype=bool)
     uv, z = camera.project(kp)
-    d = robust_depth_at(depth_thw_m, uv, config.depth_window, config.depth_range_m)
+    d = robust_depth_at(depth_thw, uv, config.depth_window, config.depth_range_m, depth_scale=depth_scale)
     with np.errstate(invalid="ignore", divide="ignore"):
         ok = valid[:, None] & np.isfinite(d) & (z > 0.05)
         ok &= ~self_occluded(uv, z, camera.fx, config.finger_radius_m)
@@ -148,15 +150,18 @@ class GripperTrack:
 def hand_to_gripper(
     keypoints_t213: np.ndarray,
     valid_t: np.ndarray,
-    depth_thw_m: np.ndarray,
+    depth_thw: np.ndarray,
     camera: PinholeCamera,
     config: HandToGripperConfig,
+    depth_scale: float = 1.0,
 ) -> GripperTrack:
+    """HaMeR keypoints (camera frame) to gripper-equivalent poses and commands, aligned to the depth
+    image (``depth_thw`` in units of ``depth_scale`` metres) when ``config.align_to_depth``."""
     valid = np.asarray(valid_t, dtype=bool)
     kp = np.asarray(keypoints_t213, dtype=np.float64)
     aligned = np.zeros_like(valid)
     if config.align_to_depth:
-        kp, aligned = align_hand_to_depth(kp, valid, depth_thw_m, camera, config)
+        kp, aligned = align_hand_to_depth(kp, valid, depth_thw, camera, config, depth_scale)
     safe = np.where(valid[:, None, None], kp, _REFERENCE_HAND)  # keeps the SVD finite on empty frames
     return GripperTrack(
         T_cam_gripper=gripper_frame_from_keypoints(safe),

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from fractions import Fraction
@@ -39,6 +40,7 @@ COTRACKER_VISIBILITY_THRESHOLD = 0.9
 BOARD_FILE = "board.json"
 META_FILE = "meta.json"
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+_NOT_DECODED = np.array([167, 61, 229])  # first-pixel marker of a frame not decoded (see decode_into)
 
 
 class RawFormatError(ValueError):
@@ -179,13 +181,27 @@ class _Reader:
         self.name = episode_dir.name
         self.threads = max(1, threads)
 
-    def load_frames(self, load, files: list[Path], frame_shape: tuple[int, ...], dtype) -> np.ndarray:
-        """``np.stack([load(f) for f in files])`` decoded straight into one array, on ``threads`` threads
-        (OpenCV's decoders release the GIL)."""
+    def load_frames(
+        self,
+        folder: str,
+        files: list[Path],
+        flags: int,
+        frame_shape: tuple[int, ...],
+        dtype,
+        check: Callable[[np.ndarray, str], None],
+    ) -> np.ndarray:
+        """Decode ``files`` straight into one ``(T, *frame_shape)`` array, on ``threads`` threads
+        (OpenCV's decoders release the GIL).
+
+        Each image is decoded into its own row of the array (``cv2.imread``'s ``dst``): no per-frame
+        image is allocated and copied, which costs as much as the PNG decoding itself once an episode's
+        frames no longer fit the allocator's reusable memory. ``check(img, file)`` raises the error of
+        an image that does not fit its row.
+        """
         out = np.empty((len(files), *frame_shape), dtype=dtype)
 
         def put(i: int) -> None:
-            out[i] = load(files[i])
+            self.decode_into(f"{folder}/{files[i].name}", files[i], flags, out[i], check)
 
         if self.threads == 1 or len(files) < 2:
             for i in range(len(files)):
@@ -194,6 +210,36 @@ class _Reader:
             with ThreadPoolExecutor(self.threads) as pool:
                 list(pool.map(put, range(len(files))))
         return out
+
+    def decode_into(
+        self, file: str, path: Path, flags: int, dst: np.ndarray, check: Callable[[np.ndarray, str], None]
+    ) -> None:
+        """``cv2.imread(path, dst)``, each failure turned into one RawFormatError naming the file.
+
+        With ``dst``, OpenCV raises on a size or type other than ``dst``'s, but leaves ``dst`` as it was,
+        without a sign, for some unreadable files (no decoder, a truncated header). So the first pixel is
+        set to an improbable value first; when it is still there, the file is decoded again on its own,
+        which tells a failure from an image that happens to start with that value. ``check`` says what
+        is wrong with an image that does not fit ``dst``.
+        """
+        first = dst.reshape(-1)[: dst.shape[2] if dst.ndim == 3 else 1]
+        first[:] = _NOT_DECODED[: first.size]
+        try:
+            cv2.imread(str(path), dst, flags)
+            fits = True
+        except cv2.error:
+            fits = False
+        if fits and not np.array_equal(first, _NOT_DECODED[: first.size]):
+            return
+        img = cv2.imread(str(path), flags)
+        if img is None:
+            raise self.fail(file, "-", "unreadable image")
+        check(img, file)
+        if img.shape != dst.shape or img.dtype != dst.dtype:
+            raise self.fail(
+                file, "-", f"decoded as {img.dtype} {img.shape}, expected {dst.dtype} {dst.shape}"
+            )
+        dst[...] = img
 
     def fail(self, file: str, field: str, reason: str) -> RawFormatError:
         return RawFormatError(self.name, file, field, reason)
@@ -266,15 +312,14 @@ class _Reader:
     def rgb(self, camera: PinholeCamera) -> np.ndarray:
         path = self.require_one("rgb.mp4", "rgb")
         if path.is_dir():
+            # Decoded as RGB by the codec (no BGR -> RGB pass over the frame afterwards).
+            shape = (camera.height, camera.width, 3)
+            files = self.frame_files(path)
 
-            def load(p: Path) -> np.ndarray:
-                # Decoded as RGB by the codec (no BGR -> RGB pass over the frame afterwards).
-                img = cv2.imread(str(p), cv2.IMREAD_COLOR_RGB)
-                if img is None:
-                    raise self.fail(f"rgb/{p.name}", "-", "unreadable image")
-                return self.check_size(img, camera, f"rgb/{p.name}")
+            def check(img: np.ndarray, file: str) -> None:
+                self.check_size(img, camera, file)
 
-            return self.load_frames(load, self.frame_files(path), (camera.height, camera.width, 3), np.uint8)
+            return self.load_frames("rgb", files, cv2.IMREAD_COLOR_RGB, shape, np.uint8, check)
         return self.decode_video(path, camera)
 
     def decode_video(self, path: Path, camera: PinholeCamera) -> np.ndarray:
@@ -308,19 +353,16 @@ class _Reader:
         if not folder.is_dir():
             raise self.fail("depth/", "-", "missing folder")
 
-        def load(p: Path) -> np.ndarray:
-            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise self.fail(f"depth/{p.name}", "-", "unreadable image")
+        def check(img: np.ndarray, file: str) -> None:
             if img.dtype != np.uint16 or img.ndim != 2:
                 raise self.fail(
-                    f"depth/{p.name}",
-                    "-",
-                    f"depth must be single-channel uint16, got {img.dtype} {img.shape}",
+                    file, "-", f"depth must be single-channel uint16, got {img.dtype} {img.shape}"
                 )
-            return self.check_size(img, camera, f"depth/{p.name}")
+            self.check_size(img, camera, file)
 
-        depth = self.load_frames(load, self.frame_files(folder), (camera.height, camera.width), np.uint16)
+        shape = (camera.height, camera.width)
+        files = self.frame_files(folder)
+        depth = self.load_frames("depth", files, cv2.IMREAD_UNCHANGED, shape, np.uint16, check)
         if not depth.any():
             raise self.fail("depth/", "-", "all depth images are zero (no measurement at all)")
         return depth

@@ -32,12 +32,13 @@ DEFAULT_SAME_SURFACE_M = 0.015  # metres; window pixels farther than this from t
 
 
 def robust_depth_at(
-    depth_thw_m: np.ndarray,
+    depth_thw: np.ndarray,
     uv_tk2: np.ndarray,
     window: int = DEFAULT_DEPTH_WINDOW,
     depth_range_m: tuple[float, float] = DEFAULT_DEPTH_RANGE_M,
     min_valid_fraction: float = DEFAULT_MIN_VALID_FRACTION,
     same_surface_m: float = DEFAULT_SAME_SURFACE_M,
+    depth_scale: float = 1.0,
 ) -> np.ndarray:
     """Median depth in a ``window x window`` patch around each pixel, NaN where unreliable.
 
@@ -48,14 +49,16 @@ def robust_depth_at(
     The median of a patch on a planar surface equals its centre value, while it rejects noise and holes.
 
     Args:
-        depth_thw_m: depth images ``(T, H, W)`` in metres.
+        depth_thw: depth images ``(T, H, W)``, ``depth_scale`` metres per unit: metres (1.0), or the
+            recorder's raw uint16 (0.001 for a RealSense), so a whole episode is never converted to
+            float, only the patches read here.
         uv_tk2: pixel positions ``(T, K, 2)`` (``u`` column, ``v`` row, OpenCV convention).
     Returns:
         ``(T, K)`` depth in metres, NaN where no reliable reading exists.
     """
     if window < 1 or window % 2 == 0:
         raise ValueError(f"window must be a positive odd number, got {window}")
-    depth = np.asarray(depth_thw_m)
+    depth = np.asarray(depth_thw)
     uv = np.asarray(uv_tk2, dtype=np.float64)
     T, H, W = depth.shape
     if uv.shape[0] != T or uv.shape[-1] != 2:
@@ -72,6 +75,8 @@ def robust_depth_at(
     cols = np.clip(u[..., None, None] + offsets[None, :], 0, W - 1)  # (T, K, 1, w)
     t_idx = np.arange(T)[:, None, None, None]
     patch = depth[t_idx, rows, cols].astype(np.float64).reshape(*u.shape, window * window)
+    if depth_scale != 1.0:
+        patch *= depth_scale
     # Clipping at the border repeats edge pixels; mask them so they are not counted twice.
     row_ok = (v[..., None] + offsets >= 0) & (v[..., None] + offsets < H)
     col_ok = (u[..., None] + offsets >= 0) & (u[..., None] + offsets < W)
@@ -116,16 +121,18 @@ def hold_last_valid(points_tn3: np.ndarray, valid_tn: np.ndarray) -> np.ndarray:
 def unproject_tracks(
     tracks_tn2: np.ndarray,
     visibility_tn: np.ndarray,
-    depth_thw_m: np.ndarray,
+    depth_thw: np.ndarray,
     camera: PinholeCamera,
     window: int = DEFAULT_DEPTH_WINDOW,
     depth_range_m: tuple[float, float] = DEFAULT_DEPTH_RANGE_M,
     min_valid_fraction: float = DEFAULT_MIN_VALID_FRACTION,
     same_surface_m: float = DEFAULT_SAME_SURFACE_M,
+    depth_scale: float = 1.0,
 ) -> np.ndarray:
     """2D tracks and depth to the camera-frame 3D flow ``(T, N, 4)`` with the last-valid rule.
 
-    Row ``t`` is in the camera frame of frame ``t``. Held positions (indicator 0) are held in that
+    ``depth_thw`` is in units of ``depth_scale`` metres (see :func:`robust_depth_at`). Row ``t`` is in
+    the camera frame of frame ``t``. Held positions (indicator 0) are held in that
     per-frame camera frame; pass the result through :func:`flow_to_frame` to hold them in a fixed
     frame instead.
     """
@@ -133,7 +140,9 @@ def unproject_tracks(
     vis = np.asarray(visibility_tn, dtype=bool)
     if tracks.shape[:2] != vis.shape or tracks.shape[-1] != 2:
         raise ValueError(f"tracks {tracks.shape} and visibility {vis.shape} disagree")
-    z = robust_depth_at(depth_thw_m, tracks, window, depth_range_m, min_valid_fraction, same_surface_m)
+    z = robust_depth_at(
+        depth_thw, tracks, window, depth_range_m, min_valid_fraction, same_surface_m, depth_scale
+    )
     indicator = vis & np.isfinite(z)
     points = camera.unproject(tracks, np.where(indicator, z, 0.0))
     points = hold_last_valid(points, indicator)

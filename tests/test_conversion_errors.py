@@ -83,6 +83,22 @@ def _corrupt_unreadable_image(ep: Path) -> None:
     (ep / "rgb" / "000003.png").write_bytes(b"this is not a png")
 
 
+def _corrupt_truncated_image(ep: Path) -> None:
+    p = ep / "depth" / "000005.png"
+    p.write_bytes(p.read_bytes()[:200])  # a valid PNG header, the data cut off
+
+
+def _corrupt_depth_8bit(ep: Path) -> None:
+    p = ep / "depth" / "000002.png"
+    cv2.imwrite(str(p), (cv2.imread(str(p), cv2.IMREAD_UNCHANGED) // 256).astype(np.uint8))
+
+
+def _corrupt_image_size(ep: Path) -> None:
+    p = ep / "rgb" / "000001.png"
+    img = cv2.imread(str(p))
+    cv2.imwrite(str(p), cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2)))
+
+
 def _corrupt_meta(ep: Path) -> None:
     meta = json.loads((ep / "meta.json").read_text())
     del meta["task"]
@@ -98,6 +114,9 @@ CASES = {
     "no_board": (_corrupt_no_board, ["rgb", "board", "not detected in any of the 10 frames"]),
     "zero_depth": (_corrupt_zero_depth, ["depth/", "all depth images are zero"]),
     "unreadable_image": (_corrupt_unreadable_image, ["rgb/000003.png", "unreadable image"]),
+    "truncated_image": (_corrupt_truncated_image, ["depth/000005.png", "unreadable image"]),
+    "depth_8bit": (_corrupt_depth_8bit, ["depth/000002.png", "single-channel uint16, got uint8"]),
+    "image_size": (_corrupt_image_size, ["rgb/000001.png", "meta.json camera says"]),
     "meta": (_corrupt_meta, ["meta.json", "task", "missing key"]),
 }
 

@@ -300,3 +300,22 @@ def test_native_tool_outputs(tmp_path, small_episode):
     np.testing.assert_allclose(back.tracks, ep.tracks, atol=1e-4)
     np.testing.assert_array_equal(back.visibility, ep.visibility)  # 0.95 > 0.9 > 0.5
     np.testing.assert_allclose(back.T_world_cam, ep.T_world_cam, atol=1e-6)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_frames_decode_in_place_including_one_that_starts_with_the_not_decoded_marker(tmp_path, threads):
+    """Frames decoded into the episode array equal OpenCV's own decoding, also for a frame whose first
+    pixel is the reader's "not decoded" marker (it is checked by decoding that frame again)."""
+    from lerobot_egoavflow.conversion.raw_format import _NOT_DECODED, _Reader
+
+    rng = np.random.default_rng(4)
+    folder = tmp_path / "rgb"
+    folder.mkdir()
+    frames = rng.integers(0, 256, size=(5, 12, 16, 3), dtype=np.uint8)
+    frames[2, 0, 0] = _NOT_DECODED
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    reader = _Reader(tmp_path, threads=threads)
+    files = reader.frame_files(folder)
+    got = reader.load_frames("rgb", files, cv2.IMREAD_COLOR_RGB, (12, 16, 3), np.uint8, lambda img, f: None)
+    np.testing.assert_array_equal(got, frames)

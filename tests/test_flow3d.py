@@ -87,6 +87,23 @@ def test_robust_depth_matches_brute_force():
     np.testing.assert_allclose(got[0], ref, equal_nan=True)
 
 
+def test_robust_depth_reads_raw_recorder_units_like_metres():
+    """uint16 millimetres with ``depth_scale=0.001`` give what the same depth in metres gives."""
+    rng = np.random.default_rng(3)
+    rows, cols = np.mgrid[0:40, 0:50]
+    raw = (900 + 4 * cols + 2 * rows + rng.integers(-3, 4, size=(3, 40, 50))).astype(np.uint16)  # a slope
+    raw[:, 10:20, 10:30] = 500  # a nearer box with an edge
+    raw[rng.uniform(size=raw.shape) < 0.15] = 0  # holes stay holes
+    raw[0, 30:, 40:] = 9000  # beyond the range once scaled
+    uv = np.stack([rng.uniform(-3, 53, (3, 64)), rng.uniform(-3, 43, (3, 64))], axis=-1)
+    metres = raw.astype(np.float64) * 0.001
+    want = robust_depth_at(metres, uv, window=5, same_surface_m=0.01)
+    got = robust_depth_at(raw, uv, window=5, same_surface_m=0.01, depth_scale=0.001)
+    assert np.isfinite(want).sum() > 100 and np.isnan(want).sum() > 5
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12, equal_nan=True)
+
+
 def test_robust_depth_rejects_holes_range_and_takes_the_tracked_surface():
     depth = np.full((1, 30, 30), 0.8)
     depth[0, :, 15:] = 0.5  # an occluder edge at column 15
