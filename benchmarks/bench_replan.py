@@ -188,6 +188,15 @@ def bench_preset(preset: str, args, reward_fn, device) -> None:
         f"(SVDD without the reward: {t_svdd0 * 1e3:.0f} ms)"
     )
     print(f"  SVDD / DDIM: {t_svdd / t_ddim:.2f}x (target <= 1.3x)")
+    # SVDD runs one pass of batch 1 and K - 1 of batch M (its last step lands on the output), DDIM K of
+    # batch 1: the ratio is about (1 + (K - 1) c) / K for c = cost(batch M) / cost(batch 1). The target
+    # needs c <= (1.3 K - 1) / (K - 1), i.e. hardware on which a batch of M costs about one of 1 (a
+    # GPU); a CPU does M times the arithmetic, and gets at best its batch-1 inefficiency back.
+    c = t_many / t_one
+    print(
+        f"  forward passes alone predict {(1 + (K - 1) * c) / K:.2f}x; 1.3x needs batch {M} <= "
+        f"{(1.3 * K - 1) / (K - 1):.2f}x batch 1 (here {c:.2f}x; {M}x the arithmetic)"
+    )
 
 
 def bench_full_replan(args, device) -> None:

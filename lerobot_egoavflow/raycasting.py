@@ -34,6 +34,19 @@ from embreex.mesh_construction import TriangleMesh
 # Padding of the per-step bounding boxes (metres) so float32 rounding at a box face never clips a hit.
 _AABB_PAD = 1e-3
 
+# The 13 slab directions of a 26-DOP (a cube's face, edge and corner directions, not normalised): the
+# robot's bound for culling segments, much tighter than its box (an arm fills little of its box).
+_DOP_DIRECTIONS = np.array(
+    [
+        *([1, 0, 0], [0, 1, 0], [0, 0, 1]),
+        *([1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1], [0, 1, -1]),
+        *([1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]),
+    ],
+    dtype=np.float64,
+)
+# Bit i of a DOP code: below slab i; bit 13 + i: above it (as float64 weights: their sums are exact).
+_DOP_BIT_WEIGHTS = 2.0 ** np.arange(2 * len(_DOP_DIRECTIONS))
+
 
 @cache
 def _pool(num_threads: int) -> ThreadPoolExecutor:
@@ -95,6 +108,23 @@ def occluded_query(
     return np.concatenate([f.result() for f in futures]) != -1
 
 
+def dop_codes(
+    points_3n: np.ndarray, lo_dn: np.ndarray, hi_dn: np.ndarray, out_2dn: np.ndarray | None = None
+) -> np.ndarray:
+    """Which slabs ``lo_i <= x . n_i <= hi_i`` of a 26-DOP (:data:`_DOP_DIRECTIONS`) points ``(3, n)``
+    lie outside, as ``(n,)`` uint32 bits: bit ``i`` below slab ``i``, bit ``13 + i`` above it.
+
+    When the codes of a segment's two ends share a bit, both lie beyond the same face plane, so the
+    segment misses the DOP and every triangle inside it. ``lo``/``hi`` broadcast against ``(13, n)``;
+    ``out_2dn`` is an optional ``(26, n)`` float64 scratch buffer.
+    """
+    proj = _DOP_DIRECTIONS @ points_3n
+    sides = np.empty((2 * len(proj), proj.shape[1])) if out_2dn is None else out_2dn
+    np.less(proj, lo_dn, out=sides[: len(proj)], casting="unsafe")  # 1.0 or 0.0
+    np.greater(proj, hi_dn, out=sides[len(proj) :], casting="unsafe")
+    return (_DOP_BIT_WEIGHTS @ sides).astype(np.uint32)
+
+
 def segment_far_parameter(length_n: np.ndarray, surface_eps: float) -> np.ndarray:
     """Ray parameter (direction = ``q - c``) at which the blocking test stops: ``1 - eps / |q - c|``.
 
@@ -102,6 +132,28 @@ def segment_far_parameter(length_n: np.ndarray, surface_eps: float) -> np.ndarra
     """
     with np.errstate(divide="ignore"):
         return 1.0 - surface_eps / length_n
+
+
+def _grid_spacing(
+    lo: np.ndarray, hi: np.ndarray, unclipped_box: tuple[np.ndarray, np.ndarray] | None, num_steps: int
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """The unclipped box grown to hold the union box ``[lo, hi]`` (the whole space for one step, which
+    has no other copy to reach), and the grid spacing ``D`` of :class:`StepwiseMeshOcclusion`.
+
+    A clipped segment lies inside the union box ``U``: ``D > extent(U)`` isolates it (1.5 times, plus
+    5 cm, covers float32 rounding). An unclipped segment inside a box ``R`` holding ``U`` reaches
+    another step's copy, offset by ``Delta`` (``|Delta_j| >= D`` along some axis ``j``), only where
+    ``R`` meets ``U + Delta``: impossible once ``D > max_j max(R_hi - U_lo, U_hi - R_lo)_j``.
+    """
+    spacing = 1.5 * float(np.max(hi - lo)) + 0.05
+    if num_steps == 1:
+        return np.full(3, -np.inf), np.full(3, np.inf), spacing
+    if unclipped_box is None:
+        return lo, hi, spacing
+    box_lo = np.minimum(np.asarray(unclipped_box[0], dtype=np.float64), lo)
+    box_hi = np.maximum(np.asarray(unclipped_box[1], dtype=np.float64), hi)
+    reach = float(np.max(np.maximum(box_hi - lo, hi - box_lo)))
+    return box_lo, box_hi, max(spacing, reach + 0.05)
 
 
 class MeshOcclusion:
@@ -153,9 +205,19 @@ class StepwiseMeshOcclusion:
     tested against step ``t`` is first clipped to that step's (padded) bounding box and then shifted
     by the same offset. Every clipped segment lies inside the union box, and ``D`` exceeds that box's
     extent, so it can only meet its own step's triangles: one build per replan serves all steps.
+
+    Segments that lie inside ``unclipped_box`` (a box ``(lo (3,), hi (3,))`` given at construction,
+    grown to hold the union box) may skip the clip (:meth:`rays_blocked_unclipped`): ``D`` is then
+    also chosen so that no such segment, shifted into its step's cell, reaches another step's copy.
     """
 
-    def __init__(self, vertices_tv3: np.ndarray, faces_f3: np.ndarray, num_threads: int = 1):
+    def __init__(
+        self,
+        vertices_tv3: np.ndarray,
+        faces_f3: np.ndarray,
+        num_threads: int = 1,
+        unclipped_box: tuple[np.ndarray, np.ndarray] | None = None,
+    ):
         vertices_tv3, faces_f3 = _check_mesh(vertices_tv3, faces_f3, "robot mesh")
         if vertices_tv3.ndim != 3 or vertices_tv3.shape[1] == 0:
             raise ValueError(
@@ -169,9 +231,13 @@ class StepwiseMeshOcclusion:
         self.box_hi_t3 = vertices_tv3.max(axis=1) + _AABB_PAD
         self.box_lo_3t = np.ascontiguousarray(self.box_lo_t3.T)
         self.box_hi_3t = np.ascontiguousarray(self.box_hi_t3.T)
+        # Each step's 26-DOP (padded like the boxes, whose slabs are its first three).
+        proj_tvd = vertices_tv3 @ _DOP_DIRECTIONS.T
+        pad_d = _AABB_PAD * np.linalg.norm(_DOP_DIRECTIONS, axis=1)
+        self.dop_lo_td, self.dop_hi_td = proj_tvd.min(axis=1) - pad_d, proj_tvd.max(axis=1) + pad_d
         lo, hi = self.box_lo_t3.min(axis=0), self.box_hi_t3.max(axis=0)
         self.center = (lo + hi) / 2
-        spacing = 1.5 * float(np.max(hi - lo)) + 0.05
+        self.unclipped_lo, self.unclipped_hi, spacing = _grid_spacing(lo, hi, unclipped_box, T)
         side = max(1, math.ceil(round(T ** (1 / 3), 9)))
         grid = np.stack(np.unravel_index(np.arange(T), (side, side, side)), axis=-1).astype(np.float64)
         # Offsets centred on the origin keep the largest float32 coordinate as small as possible.
@@ -180,6 +246,18 @@ class StepwiseMeshOcclusion:
         stacked = (vertices_tv3 - self.center + self.offset_t3[:, None, :]).reshape(T * V, 3)
         faces_all = (faces_f3[None, :, :] + (np.arange(T, dtype=np.int32) * V)[:, None, None]).reshape(-1, 3)
         self.scene = _new_scene(stacked.astype(np.float32), faces_all) if len(faces_f3) else None
+
+    def dop_codes(self, points_n3: np.ndarray, step_n: np.ndarray) -> np.ndarray:
+        """:func:`dop_codes` of points ``(n, 3)`` against their step's DOP: ``(n,)`` uint32."""
+        return dop_codes(
+            np.asarray(points_n3, dtype=np.float64).T, self.dop_lo_td[step_n].T, self.dop_hi_td[step_n].T
+        )
+
+    def segments_miss_dop(
+        self, origins_n3: np.ndarray, targets_n3: np.ndarray, step_n: np.ndarray
+    ) -> np.ndarray:
+        """``(n,)`` bool: both ends lie beyond one face plane of the step's DOP (never blocked by it)."""
+        return (self.dop_codes(origins_n3, step_n) & self.dop_codes(targets_n3, step_n)) != 0
 
     def clip_to_step_boxes(
         self, origins_n3: np.ndarray, directions_n3: np.ndarray, tfar_n: np.ndarray, step_n: np.ndarray
@@ -254,3 +332,29 @@ class StepwiseMeshOcclusion:
             self.num_threads,
         )
         return out
+
+    def rays_blocked_unclipped(
+        self, origins_n3: np.ndarray, directions_n3: np.ndarray, tfar_n: np.ndarray, step_n: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`rays_blocked` for segments ``origin + [0, tfar] direction`` (``tfar <= 1``) that lie
+        inside ``unclipped_box``: shifted into their step's cell without clipping (raises otherwise).
+
+        The same decisions up to float32 rounding of the rays (both are float32 casts of the same
+        segment); one Embree ray per segment and no slab test, so cheaper to set up. Segments that
+        miss their step's DOP (:meth:`segments_miss_dop`) are not traced.
+        """
+        n = len(tfar_n)
+        ends = (origins_n3, origins_n3 + directions_n3)
+        if n and not all(((e >= self.unclipped_lo) & (e <= self.unclipped_hi)).all() for e in ends):
+            raise ValueError("robot mesh: rays_blocked_unclipped takes segments inside unclipped_box only")
+        if self.scene is None or n == 0:
+            return np.zeros(n, dtype=bool)
+        live = (tfar_n > 0) & ~self.segments_miss_dop(*ends, step_n)
+        blocked = occluded_query(
+            self.scene,
+            (origins_n3 + np.take(self.shift_t3, step_n, axis=0)).astype(np.float32),
+            directions_n3.astype(np.float32),
+            np.where(live, tfar_n, -1.0).astype(np.float32),
+            self.num_threads,
+        )
+        return blocked & live

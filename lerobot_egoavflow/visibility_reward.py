@@ -24,6 +24,7 @@ from lerobot_egoavflow.geometry import PinholeCamera, make_transform, rotvec_to_
 from lerobot_egoavflow.raycasting import (
     MeshOcclusion,
     StepwiseMeshOcclusion,
+    dop_codes,
     occluded_query,
 )
 
@@ -217,6 +218,44 @@ def _count_per_pose(visible_nk: np.ndarray, T: int) -> np.ndarray:
     return np.add.reduce(per_camera_k.reshape(-1, T), axis=-1, dtype=np.intp)
 
 
+# Cameras at most this far (metres, along each axis) outside the box of the query points and the
+# robot's step boxes trace the robot's rays unclipped (StepwiseMeshOcclusion.rays_blocked_unclipped:
+# no slab test); the others clipped. A larger reach spaces the robot's BVH copies wider, which
+# costs float32 resolution: at 0.5 m the copies stay within the same float32 binade as clipped ones.
+_UNCLIPPED_REACH = 0.5
+
+# A query gathers its rays when fewer than this fraction of the segments are live (_query_rays).
+_GATHER_BELOW = 0.75
+
+
+def _addition_threshold(addend: float, bound: float) -> float:
+    """The least float64 ``a`` with ``a + addend >= bound`` (the sum rounded as numpy rounds it).
+
+    The rounded sum is non-decreasing in ``a``, so ``a + addend >= bound`` exactly when ``a >= `` the
+    threshold (and ``a + addend < bound`` exactly when ``a <`` it): comparing ``a`` against it gives
+    the same booleans as comparing the sum, for every float64 ``a`` including infinities and NaN,
+    without computing the sum.
+    """
+    a, addend, bound = np.float64(bound) - np.float64(addend), np.float64(addend), np.float64(bound)
+    while a + addend >= bound:
+        a = np.nextafter(a, -np.inf)
+    while a + addend < bound:
+        a = np.nextafter(a, np.inf)
+    return float(a)
+
+
+def _image_bounds(camera: PinholeCamera, margin_px: float) -> tuple[tuple[float, float, float], ...]:
+    """Per image axis ``(focal, lo, hi)``: with ``a = (x focal) (1 / z)``, the pixel ``u = a + c``
+    satisfies ``margin <= u < size - margin`` exactly when ``lo <= a < hi`` (:func:`_addition_threshold`)."""
+    return tuple(
+        (focal, _addition_threshold(centre, margin_px), _addition_threshold(centre, size - margin_px))
+        for focal, centre, size in (
+            (camera.fx, camera.cx, camera.width),
+            (camera.fy, camera.cy, camera.height),
+        )
+    )
+
+
 class _SegmentLayout:
     """Per-replan arrays for ``K = B * T`` camera poses (B per step), stored component-major.
 
@@ -233,20 +272,28 @@ class _SegmentLayout:
     def __init__(self, q_tn3: np.ndarray, B: int, robot: StepwiseMeshOcclusion | None):
         T, N = q_tn3.shape[:2]
         K = B * T
+        self.num_steps = T
         self.q_3nk = np.ascontiguousarray(np.tile(q_tn3.transpose(2, 1, 0), (1, 1, B)))
-        self.k_of_s = np.tile(np.arange(K), N)  # camera of each segment (flat index into (N, K))
-        if robot is not None:  # each camera's step box (lower, upper corner) and its shift into the BVH
-            self.box_lo_hi_23k = np.tile(np.stack([robot.box_lo_t3.T, robot.box_hi_t3.T]), (1, 1, B))
-            self.shift_3k = np.ascontiguousarray(np.tile(robot.shift_t3.T, (1, B)))
         self.d_3nk = np.empty((3, N, K))
-        self.length_nk, self.tfar_nk, self.s0_nk, self.s1_nk = (np.empty((N, K)) for _ in range(4))
+        self.length_nk, self.tfar_nk = np.empty((N, K)), np.empty((N, K))
         self.scratch_3nk = np.empty((3, N, K))  # three (N, K) temporaries
         self.d32_3nk, self.origin32_3nk = np.empty((3, N, K), np.float32), np.empty((3, N, K), np.float32)
         self.tfar32_nk = np.empty((N, K), np.float32)
-        self.visible_nk, self.crossing_nk, self.scene_live_nk = (
-            np.empty((N, K), dtype=bool) for _ in range(3)
-        )
+        self.visible_nk, self.live_nk = np.empty((N, K), dtype=bool), np.empty((N, K), dtype=bool)
         self.checks_5nk = np.empty((5, N, K), dtype=bool)
+        if robot is not None:
+            # Each camera's shift into its step's BVH cell.
+            self.shift_3k = np.ascontiguousarray(np.tile(robot.shift_t3.T, (1, B)))
+            # Each camera's step DOP and each point's DOP code (see _robot_rays).
+            self.dop_lo_dk, self.dop_hi_dk = (
+                np.tile(x.T, (1, B)) for x in (robot.dop_lo_td, robot.dop_hi_td)
+            )
+            steps_nt = np.broadcast_to(np.arange(T), (N, T))
+            point_code_nt = robot.dop_codes(q_tn3.transpose(1, 0, 2).reshape(-1, 3), steps_nt.reshape(-1))
+            self.point_code_nk = np.tile(point_code_nt.reshape(N, T), (1, B))
+            self.camera_sides_2dk = np.empty((2 * len(self.dop_lo_dk), K))
+            self.shared_code_nk = np.empty((N, K), dtype=np.uint32)
+            self.robot_live_nk = np.empty((N, K), dtype=bool)
 
 
 def _camera_coordinate(
@@ -260,27 +307,26 @@ def _camera_coordinate(
 
 
 def _segments_in_view(
-    w: _SegmentLayout, c_3k: np.ndarray, R_33k: np.ndarray, camera: PinholeCamera, margin_px: float
+    w: _SegmentLayout, c_3k: np.ndarray, R_33k: np.ndarray, image_bounds: tuple[tuple[float, ...], ...]
 ) -> np.ndarray:
     """f for every segment into ``w.visible_nk``, with the segment vectors ``q - c`` in ``w.d_3nk``.
 
     The arithmetic of :meth:`PinholeCamera.sees` on ``p = R^T (q - c)``, operation for operation
-    (``u = x fx / z + cx`` as ``(x fx) (1 / z) + cx``), so that no point at the image border flips.
+    (``u = x fx / z + cx`` as ``(x fx) (1 / z) + cx``), so that no point at the image border flips;
+    the last addition is folded into the bounds (:func:`_image_bounds`).
     """
     d = np.subtract(w.q_3nk, c_3k[:, None], out=w.d_3nk)
-    u, inv_z, tmp = w.scratch_3nk
+    a, inv_z, tmp = w.scratch_3nk
     checks = w.checks_5nk  # z > 0, u >= m, v >= m, u < W - m, v < H - m
     z = _camera_coordinate(R_33k, d, 2, inv_z, tmp)
     np.greater(z, 0.0, out=checks[0])
     np.reciprocal(z, out=inv_z)  # read only where z > 0
-    image = ((camera.fx, camera.cx, camera.width), (camera.fy, camera.cy, camera.height))
-    for l, (focal, centre, size) in enumerate(image):
-        _camera_coordinate(R_33k, d, l, u, tmp)
-        u *= focal
-        u *= inv_z
-        u += centre
-        np.greater_equal(u, margin_px, out=checks[1 + l])
-        np.less(u, size - margin_px, out=checks[3 + l])
+    for l, (focal, lo, hi) in enumerate(image_bounds):
+        _camera_coordinate(R_33k, d, l, a, tmp)
+        a *= focal
+        a *= inv_z
+        np.greater_equal(a, lo, out=checks[1 + l])
+        np.less(a, hi, out=checks[3 + l])
     return np.logical_and.reduce(checks, axis=0, out=w.visible_nk)
 
 
@@ -297,105 +343,121 @@ def _segment_lengths(w: _SegmentLayout, surface_eps: float) -> tuple[np.ndarray,
     return length, tfar
 
 
-def _scene_rays(w: _SegmentLayout, scene: MeshOcclusion, c_3k: np.ndarray) -> int:
-    """The scene's rays of all segments into the layout's float32 buffers; returns how many are live.
+def _ray_arrays(w: _SegmentLayout) -> int:
+    """The float32 directions and far parameters of every segment (shared by the scene's and the
+    robot's rays) into the layout; returns how many segments are live.
 
-    The rays of :meth:`MeshOcclusion.rays_blocked`, in the layout's order, so Embree reads them as
-    views and nothing is gathered: those out of view or shorter than ``surface_eps`` (never blocked)
-    get ``tfar = -1``, which Embree drops before any traversal (about 6 ns a ray, against about 60 ns
-    a traced one). ``w.scene_live_nk`` holds the live ones.
+    Live (``w.live_nk``): in view and longer than ``surface_eps`` (the others are never blocked).
     """
-    live = np.greater(w.tfar_nk, 0.0, out=w.scene_live_nk)
+    live = np.greater(w.tfar_nk, 0.0, out=w.live_nk)
     live &= w.visible_nk
     n_live = int(np.count_nonzero(live))
-    if n_live == 0:
-        return 0
-    # Origins per camera, then broadcast (a ufunc writing float64 results to float32 runs ~10x slower).
-    np.copyto(w.origin32_3nk, (c_3k - scene.center[:, None]).astype(np.float32)[:, None])
-    np.copyto(w.d32_3nk, w.d_3nk)
-    np.copyto(w.tfar32_nk, w.tfar_nk)
-    if n_live < live.size:
-        np.copyto(w.tfar32_nk, -1.0, where=np.logical_not(live, out=w.checks_5nk[0]))
+    if n_live:
+        np.copyto(w.d32_3nk, w.d_3nk)
+        np.copyto(w.tfar32_nk, w.tfar_nk)
     return n_live
 
 
-def _clear_scene_blocked(w: _SegmentLayout, scene: MeshOcclusion, n_live: int) -> None:
+def _query_rays(
+    w: _SegmentLayout, origin32_3k: np.ndarray, live_nk: np.ndarray, n_live: int
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
+    """One Embree query's float32 rays ``(origins (S, 3), directions (S, 3), tfar (S,))``, after the
+    flat indices of their segments (None: all ``N K`` segments, in order).
+
+    While at least :data:`_GATHER_BELOW` of the segments are live, the rays are views of the layout's
+    buffers with the others dropped (``tfar = -1``: Embree skips them before any traversal, at about
+    12 ns a ray, against 50-60 ns a traced one); otherwise the live rays are gathered (about 4 ns a
+    ray). The origins come per camera, ``(3, K)``, and are broadcast or gathered.
+    """
+    if n_live >= _GATHER_BELOW * live_nk.size:
+        if n_live < live_nk.size:
+            np.copyto(w.tfar32_nk, -1.0, where=np.logical_not(live_nk, out=w.checks_5nk[0]))
+        np.copyto(w.origin32_3nk, origin32_3k[:, None])
+        return None, w.origin32_3nk.reshape(3, -1).T, w.d32_3nk.reshape(3, -1).T, w.tfar32_nk.reshape(-1)
+    s_idx = np.flatnonzero(live_nk)
+    k_idx = s_idx % live_nk.shape[1]
+    return (
+        s_idx,
+        origin32_3k.take(k_idx, axis=1).T,
+        w.d32_3nk.reshape(3, -1).take(s_idx, axis=1).T,
+        w.tfar32_nk.reshape(-1).take(s_idx),
+    )
+
+
+def _clear_blocked(w: _SegmentLayout, rays: tuple, live_nk: np.ndarray, blocked: np.ndarray) -> None:
+    """Clear ``w.visible_nk`` where the query on :func:`_query_rays`' ``rays`` found a hit."""
+    s_idx = rays[0]
+    if s_idx is None:
+        blocked = blocked.reshape(live_nk.shape)
+        blocked &= live_nk  # embreex reports the dropped rays as occluded
+        np.greater(w.visible_nk, blocked, out=w.visible_nk)  # visible and not blocked
+    else:
+        w.visible_nk.reshape(-1)[s_idx[blocked]] = False
+
+
+def _scene_rays(w: _SegmentLayout, scene: MeshOcclusion, c_3k: np.ndarray, n_live: int) -> tuple:
+    """The scene's rays of the live segments (:meth:`MeshOcclusion.rays_blocked`'s), see
+    :func:`_query_rays`. Origins per camera, then broadcast: a ufunc writing float64 results to
+    float32 runs ~10x slower than this cast."""
+    return _query_rays(w, (c_3k - scene.center[:, None]).astype(np.float32), w.live_nk, n_live)
+
+
+def _robot_rays(
+    w: _SegmentLayout, robot: StepwiseMeshOcclusion, c_3k: np.ndarray
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The robot's unclipped rays (:meth:`StepwiseMeshOcclusion.rays_blocked_unclipped`): the
+    segments to trace into ``w.robot_live_nk``; returns the rays' origins per camera ``(3, K)``
+    float32, and the cameras outside the unclipped box ``(K,)`` (their segments take the clipped
+    rays, :func:`_clear_robot_blocked_clipped`) or None when there are none.
+
+    A live segment is traced unless both its ends lie beyond the same face plane of its step's DOP
+    (:meth:`StepwiseMeshOcclusion.segments_miss_dop`): then it misses every triangle of the step.
+    The points' codes are computed once per replan, so the test costs a few operations per camera
+    and two per segment, and it spares Embree about half of the rays that reach the robot's box.
+    """
+    camera_code_k = dop_codes(c_3k, w.dop_lo_dk, w.dop_hi_dk, out_2dn=w.camera_sides_2dk)
+    shared = np.bitwise_and(w.point_code_nk, camera_code_k, out=w.shared_code_nk)
+    culled = np.not_equal(shared, 0, out=w.robot_live_nk)
+    traced = np.greater(w.live_nk, culled, out=culled)  # live and not culled
+    far_k = None
+    lo, hi = robot.unclipped_lo, robot.unclipped_hi
+    if not (np.all(c_3k.min(axis=1) >= lo) and np.all(c_3k.max(axis=1) <= hi)):
+        far_k = ((c_3k < lo[:, None]) | (c_3k > hi[:, None])).any(axis=0)
+        traced &= ~far_k
+    return (c_3k + w.shift_3k).astype(np.float32), far_k
+
+
+def _clear_scene_blocked(w: _SegmentLayout, scene: MeshOcclusion, rays: tuple) -> None:
     """Clear ``w.visible_nk`` where the scene blocks the segment (Embree on :func:`_scene_rays`)."""
-    blocked = occluded_query(
-        scene.scene,
-        w.origin32_3nk.reshape(3, -1).T,
-        w.d32_3nk.reshape(3, -1).T,
-        w.tfar32_nk.reshape(-1),
-        scene.num_threads,
-    ).reshape(w.visible_nk.shape)
-    if n_live < blocked.size:
-        blocked &= w.scene_live_nk  # embreex reports the dropped rays as occluded
-    w.visible_nk &= np.logical_not(blocked, out=blocked)
+    _clear_blocked(w, rays, w.live_nk, occluded_query(scene.scene, *rays[1:], scene.num_threads))
 
 
-def _clip_to_step_boxes(w: _SegmentLayout, c_3k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:meth:`StepwiseMeshOcclusion.clip_to_step_boxes` on the layout: ``(s0, s1)``, each ``(N, K)``.
-
-    The same slab test with the same roundings, one axis at a time: ``1 / d`` then products, and
-    ``min``/``max`` grouped differently (which gives the same values and the same signed zeros).
-    """
-    lo_c_3k, hi_c_3k = w.box_lo_hi_23k - c_3k
-    s0, s1 = w.s0_nk, w.s1_nk
-    a, b, inv = w.scratch_3nk
-    for j in range(3):
-        np.reciprocal(w.d_3nk[j], out=inv)
-        np.multiply(lo_c_3k[j], inv, out=a)
-        np.multiply(hi_c_3k[j], inv, out=b)
-        if j == 0:
-            np.minimum(a, b, out=s0)
-            np.maximum(a, b, out=s1)
-        else:
-            np.maximum(s0, np.minimum(a, b, out=inv), out=s0)
-            np.minimum(s1, np.maximum(a, b, out=inv), out=s1)
-    np.maximum(s0, 0.0, out=s0)
-    np.minimum(s1, w.tfar_nk, out=s1)
-    return s0, s1
-
-
-def _robot_rays(w: _SegmentLayout, c_3k: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The robot's rays of the segments in view that cross their step's box: ``(segment index (S,),
-    start, direction (S, 3) and tfar (S,) float32)``.
-
-    :meth:`StepwiseMeshOcclusion.rays_blocked`'s rays, clipped to the box and shifted into the step's
-    cell of the BVH, computed (like every per-segment array) before any Embree query: the queries'
-    traversals push the pass's arrays out of the cache.
-    """
-    s0, s1 = _clip_to_step_boxes(w, c_3k)
-    crossing = np.greater_equal(s1, s0, out=w.crossing_nk)
-    crossing &= w.visible_nk
-    s_idx = np.flatnonzero(crossing)
-    k_idx = w.k_of_s.take(s_idx)
-    d_3s = w.d_3nk.reshape(3, -1).take(s_idx, axis=1)
-    s0, s1 = s0.reshape(-1).take(s_idx), s1.reshape(-1).take(s_idx)
-    start_3s = c_3k.take(k_idx, axis=1)
-    start_3s += s0 * d_3s
-    start_3s += w.shift_3k.take(k_idx, axis=1)
-    return s_idx, start_3s.astype(np.float32).T, d_3s.astype(np.float32).T, (s1 - s0).astype(np.float32)
-
-
-def _clear_robot_blocked(
-    w: _SegmentLayout, robot: StepwiseMeshOcclusion, rays: tuple[np.ndarray, ...]
-) -> int:
-    """Clear ``w.visible_nk`` where the robot blocks a segment still visible after the scene's query
-    (Embree on :func:`_robot_rays`, the others dropped with ``tfar = -1``); returns how many were live."""
-    s_idx, start_s3, d_s3, tfar_s = rays
-    flat = w.visible_nk.reshape(-1)
-    clear = flat.take(s_idx)
-    n_live = int(np.count_nonzero(clear))
-    if n_live == 0:
-        return 0
-    if n_live < len(s_idx):
-        np.copyto(tfar_s, -1.0, where=~clear)
-    blocked = occluded_query(robot.scene, start_s3, d_s3, tfar_s, robot.num_threads)
-    if n_live < len(s_idx):
-        blocked &= clear
-    flat[s_idx[blocked]] = False
+def _clear_robot_blocked(w: _SegmentLayout, robot: StepwiseMeshOcclusion, origin32_3k: np.ndarray) -> int:
+    """Clear ``w.visible_nk`` where the robot blocks a segment of :func:`_robot_rays` still visible
+    after the scene's query (Embree on their rays); returns how many were traced."""
+    live = np.logical_and(w.robot_live_nk, w.visible_nk, out=w.robot_live_nk)
+    n_live = int(np.count_nonzero(live))
+    if n_live:
+        rays = _query_rays(w, origin32_3k, live, n_live)
+        _clear_blocked(w, rays, live, occluded_query(robot.scene, *rays[1:], robot.num_threads))
     return n_live
+
+
+def _clear_robot_blocked_clipped(
+    w: _SegmentLayout, robot: StepwiseMeshOcclusion, c_3k: np.ndarray, far_k: np.ndarray
+) -> int:
+    """Clear ``w.visible_nk`` where the robot blocks a visible segment of a camera in ``far_k``, by
+    :meth:`StepwiseMeshOcclusion.rays_blocked` (clipped rays); returns how many segments were tested."""
+    s_idx = np.flatnonzero(w.visible_nk & far_k)
+    k_idx = s_idx % len(far_k)
+    blocked = robot.rays_blocked(
+        c_3k[:, k_idx].T,
+        w.d_3nk.reshape(3, -1)[:, s_idx].T,
+        w.tfar_nk.reshape(-1)[s_idx],
+        k_idx % w.num_steps,
+    )
+    w.visible_nk.reshape(-1)[s_idx[blocked]] = False
+    return len(s_idx)
 
 
 class VisibilityReward:
@@ -448,7 +510,9 @@ class VisibilityReward:
                 raise ValueError(
                     f"VisibilityReward.prepare: robot_vertices_tv3 must be ({T}, V, 3), got {rv.shape}"
                 )
-            self._robot = StepwiseMeshOcclusion(rv, robot_faces_f3, num_threads=threads)
+            # Unclipped rays for the cameras near the query points (see _UNCLIPPED_REACH).
+            near = (q.min(axis=(0, 1)) - _UNCLIPPED_REACH, q.max(axis=(0, 1)) + _UNCLIPPED_REACH)
+            self._robot = StepwiseMeshOcclusion(rv, robot_faces_f3, threads, unclipped_box=near)
             if self._robot.scene is None:
                 self._robot = None
         # The scene BVH is kept across replans while the mesh is unchanged (trimesh hashes its arrays).
@@ -466,6 +530,7 @@ class VisibilityReward:
         self._dR_t3p3 = perturbation_factors(self._dR)
         dpos_pt3 = np.concatenate([np.zeros((1, T, 3)), np.swapaxes(self._dpos, 0, 1)])
         self._dpos_3pt = np.ascontiguousarray(dpos_pt3.transpose(2, 0, 1))
+        self._image_bounds = _image_bounds(self.camera, self.config.margin_px)
         self._layouts: dict[int, _SegmentLayout] = {}
         self._prepared = True
 
@@ -508,22 +573,31 @@ class VisibilityReward:
         :meth:`_run_queries`.
         """
         w = self._layout(c_3k.shape[1] // self.query_points_tn3.shape[0])
+        scene_rays = robot_rays = None
         with np.errstate(divide="ignore", invalid="ignore"):
-            _segments_in_view(w, c_3k, R_33k, self.camera, self.config.margin_px)
+            _segments_in_view(w, c_3k, R_33k, self._image_bounds)
             _segment_lengths(w, self.config.surface_eps)
-            robot_rays = None if self._robot is None else _robot_rays(w, c_3k)
-            n_scene = 0 if self._scene is None else _scene_rays(w, self._scene, c_3k)
-        return w, (n_scene, robot_rays)
+            n_live = _ray_arrays(w)
+            if n_live and self._robot is not None:
+                robot_rays = _robot_rays(w, self._robot, c_3k)
+            if n_live and self._scene is not None:
+                scene_rays = _scene_rays(w, self._scene, c_3k, n_live)
+        return w, (n_live, c_3k, scene_rays, robot_rays)
 
     def _run_queries(self, w: _SegmentLayout, pending: tuple) -> None:
         """The Embree queries of :meth:`_segment_pass`: clear ``w.visible_nk`` where the scene, then
         the robot (for the segments still visible), blocks the segment. Records the number of rays
         each query traced in ``self.queried_rays`` (the others are dropped unqueried)."""
-        n_scene, robot_rays = pending
-        if n_scene:
-            _clear_scene_blocked(w, self._scene, n_scene)
-        n_robot = 0 if robot_rays is None else _clear_robot_blocked(w, self._robot, robot_rays)
-        self.queried_rays = {"scene": n_scene, "robot": n_robot}
+        n_live, c_3k, scene_rays, robot_rays = pending
+        n_robot = 0
+        if scene_rays is not None:
+            _clear_scene_blocked(w, self._scene, scene_rays)
+        if robot_rays is not None:
+            origin32_3k, far_k = robot_rays
+            n_robot = _clear_robot_blocked(w, self._robot, origin32_3k)
+            if far_k is not None:
+                n_robot += _clear_robot_blocked_clipped(w, self._robot, c_3k, far_k)
+        self.queried_rays = {"scene": 0 if scene_rays is None else n_live, "robot": n_robot}
 
     def __call__(self, camera_pose_mt9: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Total reward ``(M,)`` and its terms ``{"vis", "close", "margin", "safe"}`` (each ``(M,)``)."""
@@ -542,25 +616,22 @@ class VisibilityReward:
         R_33k = R_tmp33.transpose(2, 4, 1, 3, 0).reshape(3, 3, -1)
         c_3k = (v[..., :3].transpose(2, 0, 1)[:, :, None] + self._dpos_3pt[:, None]).reshape(3, -1)
         w, pending = self._segment_pass(c_3k, R_33k)
-        # R_close from the nominal segments' lengths |q - c| (the numbers r_close computes), (M, T, N);
-        # its mean as np.mean computes it (the sum, then / T N).
+        # The terms that do not depend on visibility, before the queries push numpy's code and data
+        # out of the cache. R_close from the nominal segments' lengths |q - c| (the numbers r_close
+        # computes), (M, T, N); its mean as np.mean computes it (the sum, then / T N).
         d_mtn = np.ascontiguousarray(w.length_nk.reshape(N, M, P, T)[:, :, 0].transpose(1, 2, 0))
         if cfg.close_mode == "peak":
             d_mtn = np.abs(d_mtn - cfg.close_peak)
         close = np.add.reduce(np.exp(-d_mtn), axis=(-2, -1)) / (T * N)
+        safe = r_safe(v[..., :3], self.gripper_pos_t3, cfg.sigma_safe)
+        weighted_close, weighted_safe = cfg.lambda_close * close, cfg.lambda_safe * safe
         self._run_queries(w, pending)
         # R_vis of every pose: the count of visible segments over T N, exactly r_vis's mean of 0 / 1.
         vis = _count_per_pose(w.visible_nk, T).reshape(M, P) / (T * N)  # (M, 1 + J)
-        terms = {
-            "vis": vis[:, 0],
-            "close": close,
-            "margin": r_margin(vis[:, 1:], cfg.lambda_var) if cfg.n_perturb else np.zeros(M),
-            "safe": r_safe(v[..., :3], self.gripper_pos_t3, cfg.sigma_safe),
-        }
-        total = (
-            terms["vis"]
-            + cfg.lambda_close * terms["close"]
-            + cfg.lambda_margin * terms["margin"]
-            + cfg.lambda_safe * terms["safe"]
-        )
+        margin = r_margin(vis[:, 1:], cfg.lambda_var) if cfg.n_perturb else np.zeros(M)
+        # R_vis + lambda_c R_close + lambda_m R_marg + lambda_s R_safe, summed left to right.
+        total = vis[:, 0] + weighted_close
+        total += cfg.lambda_margin * margin
+        total += weighted_safe
+        terms = {"vis": vis[:, 0], "close": close, "margin": margin, "safe": safe}
         return total, terms

@@ -12,11 +12,12 @@ from lerobot_egoavflow.geometry import (
     rot6d_to_matrix,
     rotvec_to_matrix,
 )
-from lerobot_egoavflow.raycasting import MeshOcclusion, StepwiseMeshOcclusion
+from lerobot_egoavflow.raycasting import MeshOcclusion, StepwiseMeshOcclusion, segment_far_parameter
 from lerobot_egoavflow.visibility_reward import (
+    _UNCLIPPED_REACH,
     RewardConfig,
     VisibilityReward,
-    _clip_to_step_boxes,
+    _addition_threshold,
     _rotations_tm33,
     perturb_camera_poses,
     r_close,
@@ -173,10 +174,16 @@ def test_r_vis_matches_brute_force_on_1000_random_scenes():
             expected_scene_only[:, :, t] = (fov & ~blocked_scene).reshape(got.shape[0], got.shape[1], N)
             expected_robot_only[:, :, t] = (fov & ~blocked_robot).reshape(got.shape[0], got.shape[1], N)
 
-            # The two engines also agree segment by segment, in view or not.
+            # The two engines also agree segment by segment, in view or not, the robot's with clipped
+            # and with unclipped rays (the reward's, for cameras near the points).
             np.testing.assert_array_equal(reward._scene.segments_blocked(c, targets, EPS), blocked_scene)
+            steps = np.full(len(c), t)
             np.testing.assert_array_equal(
-                reward._robot.segments_blocked(c, targets, np.full(len(c), t), EPS), blocked_robot
+                reward._robot.segments_blocked(c, targets, steps, EPS), blocked_robot
+            )
+            tfar = segment_far_parameter(np.linalg.norm(targets - c, axis=-1), EPS)
+            np.testing.assert_array_equal(
+                reward._robot.rays_blocked_unclipped(c, targets - c, tfar, steps), blocked_robot
             )
             counts["fov_out"] += int((~fov).sum())
             counts["scene_blocked"] += int((fov & blocked_scene).sum())
@@ -236,27 +243,66 @@ def test_fused_helpers_are_bit_identical_to_their_references():
     v = rng.normal(size=(7, 5, 9)) * rng.choice([1e-6, 1.0, 1e3], size=(7, 5, 1))
     v[0, 0, 6:9] = 0.0  # a zero second column
     np.testing.assert_array_equal(_rotations_tm33(v).transpose(1, 0, 2, 3), rot6d_to_matrix(v[..., 3:9]))
-    # The slab test, on segments with direction components exactly zero and ends on the box faces.
-    scene, robot_tv3, robot_f3, q, T_cam = random_scene(rng)
-    q = q.copy()
-    q[:, 0, 0] = T_cam[0, :, 0, 3]  # d_x = 0 for the first candidate
-    robot = StepwiseMeshOcclusion(robot_tv3, robot_f3)
-    q[:, 1, 1] = robot.box_lo_t3[:, 1]
-    reward = VisibilityReward(CAMERA, RewardConfig(n_perturb=1))
-    reward.prepare(q, np.zeros((len(q), 10)), robot_tv3, robot_f3, scene)
-    T_all = perturb_camera_poses(T_cam, reward._dpos, reward._dR)
-    T_k44 = T_all.reshape(-1, 4, 4)
-    c_3k = np.ascontiguousarray(T_k44[:, :3, 3].T)
-    w, _ = reward._segment_pass(c_3k, np.ascontiguousarray(T_k44[:, :3, :3].transpose(1, 2, 0)))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s0, s1 = _clip_to_step_boxes(w, c_3k)
-    origins = c_3k[:, w.k_of_s].T
-    d, tfar = w.d_3nk.reshape(3, -1).T, w.tfar_nk.reshape(-1)
-    assert (d == 0).any()
-    ref0, ref1 = robot.clip_to_step_boxes(origins, d, tfar, w.k_of_s % len(q))
-    for got, ref in [(s0.reshape(-1), ref0), (s1.reshape(-1), ref1)]:
-        np.testing.assert_array_equal(got, ref)  # NaN where NaN
-        np.testing.assert_array_equal(np.signbit(got), np.signbit(ref))
+    # The in-view test's folded addition: a >= threshold exactly when a + addend >= bound, for the
+    # floats next to the threshold, far from it, and the special values.
+    for addend, bound in [
+        (159.5, 3.0),
+        (159.5, 317.0),
+        (335.57, 3.0),
+        (242.2, 477.0),
+        (0.1, 0.3),
+        (1e20, 1.0),
+    ]:
+        thr = _addition_threshold(addend, bound)
+        near = [np.nextafter(thr, -np.inf), thr, np.nextafter(thr, np.inf)]
+        a = np.array([*near, *(thr + rng.normal(size=200) * 1e-12), -np.inf, np.inf, np.nan, 0.0, -0.0])
+        with np.errstate(invalid="ignore"):
+            np.testing.assert_array_equal(a >= thr, a + addend >= bound)
+            np.testing.assert_array_equal(a < thr, a + addend < bound)
+        assert near[0] + addend < bound <= near[1] + addend
+
+
+def test_robot_dop_culls_only_segments_that_miss_the_robot():
+    """A segment whose ends lie beyond one face plane of its step's 26-DOP is never blocked by the
+    robot, and the DOP culls more than the box (an arm fills little of its box)."""
+    rng = np.random.default_rng(8)
+    upper = trimesh.creation.box([0.3, 0.03, 0.03]).apply_translation([0.15, 0.0, 0.0])
+    fore = trimesh.creation.box([0.03, 0.03, 0.3]).apply_translation([0.3, 0.0, 0.15])
+    arm = trimesh.util.concatenate([upper, fore])  # an L-shaped arm
+    poses = [make_transform(rotvec_to_matrix(rng.normal(size=3)), rng.normal(size=3) * 0.1) for _ in range(4)]
+    robot = StepwiseMeshOcclusion(
+        np.stack([trimesh.transform_points(arm.vertices, P) for P in poses]), arm.faces
+    )
+    origins, targets = rng.normal(size=(40000, 3)) * 0.4, rng.normal(size=(40000, 3)) * 0.3
+    steps = rng.integers(4, size=40000)
+    missed = robot.segments_miss_dop(origins, targets, steps)
+    blocked = robot.segments_blocked(origins, targets, steps, EPS)
+    assert not (missed & blocked).any()
+    s0, s1 = robot.clip_to_step_boxes(origins, targets - origins, np.ones(len(steps)), steps)
+    in_box = s1 >= s0
+    assert blocked.sum() > 500 and (missed & in_box).sum() > 0.2 * in_box.sum()
+
+
+def test_far_cameras_take_clipped_robot_rays_and_match_brute_force():
+    """Cameras beyond the unclipped box (and some inside it, in one batch) agree with the reference."""
+    rng = np.random.default_rng(21)
+    config = RewardConfig(n_perturb=1, sigma_pos=0.01, sigma_rot=0.01, surface_eps=EPS)
+    far_seen = 0
+    for _ in range(20):
+        scene, robot_tv3, robot_f3, q, T_cam = random_scene(rng)
+        T = len(q)
+        T_cam = T_cam.copy()
+        view = T_cam[0, :, :3, 2]  # move the first candidate back along its optical axis
+        T_cam[0, :, :3, 3] -= view * rng.uniform(1.0, 3.0)
+        reward = VisibilityReward(CAMERA, config)
+        reward.prepare(q, np.zeros((T, 10)), robot_tv3, robot_f3, scene)
+        T_all = perturb_camera_poses(T_cam, reward._dpos, reward._dR)
+        c = T_all[..., :3, 3].reshape(-1, 3)
+        far = (c < reward._robot.unclipped_lo).any(axis=-1) | (c > reward._robot.unclipped_hi).any(axis=-1)
+        far_seen += int(far.any() and not far.all())
+        expected = reference_visibility(scene, robot_tv3, robot_f3, q, T_all, config.margin_px)
+        np.testing.assert_array_equal(reward.visibility(T_all), expected)
+    assert far_seen >= 10 and _UNCLIPPED_REACH > 0
 
 
 def test_surface_eps_semantics_on_thin_walls():
