@@ -3,6 +3,7 @@
     python benchmarks/bench_sim.py                 # speeds + oracle on 10 seeds per task
     python benchmarks/bench_sim.py --seeds 50      # the acceptance numbers (about 25 minutes on 2 cores)
     python benchmarks/bench_sim.py --no-oracle     # speeds only
+    python benchmarks/bench_sim.py --no-speed --seeds 50 --tasks spray towel   # oracle on two tasks
 
 Speeds are ratios against a baseline measured in the same run: the bare physics of one control
 step (125 MuJoCo steps) for the env, real time at the recording rate for the demos.
@@ -82,11 +83,11 @@ def bench_demos(episodes: int) -> None:
         print(f"  {size}: {rate:6.1f} frames/s  ({rate / config.fps:.2f} x real time at {config.fps:g} fps)")
 
 
-def bench_oracle(seeds: int, calibration: int) -> None:
+def bench_oracle(seeds: int, calibration: int, tasks: tuple[str, ...] = TASK_NAMES) -> None:
     print(f"== scripted oracle, seeds 0..{seeds - 1}; best fixed camera chosen on {calibration} other seeds")
     header = ("task", "oracle", "fixed cam", "fixed: out of view", "R_vis oracle/fixed")
     print(f"  {header[0]:13s} {header[1]:>8s} {header[2]:>10s} {header[3]:>19s} {header[4]:>19s}")
-    for task in TASK_NAMES:
+    for task in tasks:
         env = EgoAVFlowEnv(task, pixels=False)
         oracle = [run_episode(env, ScriptedOracle(env, "oracle"), s) for s in range(seeds)]
         view, _ = best_fixed_view(env, calibration_seeds=list(range(10_000, 10_000 + calibration)))
@@ -112,13 +113,18 @@ def main() -> None:
     parser.add_argument(
         "--calibration-seeds", type=int, default=5, help="seeds that pick the best fixed camera"
     )
+    parser.add_argument(
+        "--tasks", nargs="+", choices=TASK_NAMES, default=list(TASK_NAMES), help="oracle tasks"
+    )
     parser.add_argument("--no-oracle", action="store_true")
+    parser.add_argument("--no-speed", action="store_true", help="skip the env and demo speed measurements")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    bench_env(args.steps)
-    bench_demos(args.episodes)
+    if not args.no_speed:
+        bench_env(args.steps)
+        bench_demos(args.episodes)
     if not args.no_oracle:
-        bench_oracle(args.seeds, args.calibration_seeds)
+        bench_oracle(args.seeds, args.calibration_seeds, tuple(args.tasks))
 
 
 if __name__ == "__main__":

@@ -214,3 +214,38 @@ def test_static_scene_mesh_blocks_the_rays_the_simulator_blocks():
         blocked[r] |= np.linalg.norm(p - o_m[r]) < np.linalg.norm(t_m[r] - o_m[r]) - 1e-6
     assert 0 < sim.sum() < len(sim)
     assert (sim != ~blocked).mean() < 0.02  # ties at grazing edges aside
+
+
+def test_spray_shelf_hides_the_bottle_from_above_the_widowx_shoulder():
+    """With the camera arm behind the WidowX, the best fixed camera stood above and beside the
+    WidowX's shoulder and saw all of the bottle under a shelf board 6 cm over it; under the spray's
+    3 cm board 2 of its 4 points are left (below the 0.7 threshold), while a low view along the
+    shelf's axis still sees 3. The doll's and toilet paper's fixtures keep the builders' defaults."""
+    from lerobot_egoavflow.sim.tasks import crate, drawer, shelf
+
+    task = Task("spray")
+    T = task.start_slot.T_world_slot
+    points = task.points_world(T)[: task.n_object_points]
+    old_shelf, _ = shelf("left", task.object, "start_shelf")  # the 6 cm board
+    seen = {}
+    for label, fixtures in (("old", (old_shelf, task.fixtures[1])), ("new", task.fixtures)):
+        sc = SimScene(fixtures, (task.object.model,), robots=False)
+        sc.set_object_pose(task.object.model.name, T)
+        mujoco.mj_forward(sc.model, sc.data)
+        for view, camera in (
+            ("shoulder", np.array([-0.13, 0.46, 0.43])),
+            ("low", T[:3, 3] + [0, 0.45, 0.12]),
+        ):
+            seen[label, view] = int(
+                segment_visible(sc.model, sc.data, camera, points, surface_eps=0.01).sum()
+            )
+    assert seen == {("old", "shoulder"): 4, ("new", "shoulder"): 2, ("old", "low"): 3, ("new", "low"): 3}
+    doll, paper = Task("doll"), Task("toilet_paper")
+    assert doll.fixtures == (
+        drawer("right", doll.object, "start_drawer")[0],
+        shelf("left", doll.object, "goal_shelf")[0],
+    )
+    assert paper.fixtures == (
+        crate("left", paper.object, "start_crate")[0],
+        shelf("right", paper.object, "goal_shelf")[0],
+    )
