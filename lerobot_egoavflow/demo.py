@@ -5,7 +5,8 @@
 2. ``egoavflow-convert`` into a LeRobotDataset with 3D flow in the marker frame,
 3. ``lerobot-train --policy.type=egoavflow`` (small preset, briefly),
 4. ``lerobot-eval --env.type=egoavflow`` with SVDD view planning, then the same policy with the view
-   policy's prior (human-viewpoint imitation), and the success rate and visibility of each.
+   policy's prior (human-viewpoint imitation), the WidowX starting where the demonstrations start,
+   and the success rate and visibility of each.
 
 Everything is generated here; nothing is downloaded. The full-size recipe is in the README.
 """
@@ -19,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_egoavflow.benchmark import demonstration_start_pose
 from lerobot_egoavflow.stages import console_script, run_logged, warmup_steps
 
 REPO_ID = "egoavflow/demo"
@@ -83,9 +85,19 @@ def train(dataset_root: Path, out_dir: Path, steps: int, batch_size: int, seed: 
 
 
 def evaluate(
-    policy_dir: Path, task: str, view_sampling: str, episodes: int, out_dir: Path, log: Path
+    policy_dir: Path,
+    task: str,
+    view_sampling: str,
+    episodes: int,
+    out_dir: Path,
+    log: Path,
+    wx_start_pose: list[float] | None = None,
 ) -> dict:
-    """Stage 4: ``lerobot-eval`` in the simulated scene; returns LeRobot's aggregated metrics."""
+    """Stage 4: ``lerobot-eval`` in the simulated scene; returns LeRobot's aggregated metrics.
+
+    ``wx_start_pose``: the WidowX's start gripper pose (10-D, marker frame), as the benchmark starts it
+    where the demonstrations start (``None``: its home configuration)."""
+    start = [f"--env.wx_start_pose={json.dumps(wx_start_pose)}"] if wx_start_pose is not None else []
     run_logged(
         [
             console_script("lerobot-eval"),
@@ -94,6 +106,7 @@ def evaluate(
             "--policy.device=cpu",
             "--env.type=egoavflow",
             f"--env.task={task}",
+            *start,
             f"--eval.n_episodes={episodes}",
             "--eval.batch_size=1",
             f"--output_dir={out_dir}",
@@ -127,13 +140,22 @@ def main(argv: list[str] | None = None) -> int:
             f"[3/4] lerobot-train --policy.type=egoavflow (small preset, {args.steps} steps) -> {train_dir}"
         )
         train(dataset_root, train_dir, args.steps, args.batch_size, args.seed, work / "train.log")
+    # The demonstrators' hands start behind the WidowX's base, far from its home pose (docs/simulation.md,
+    # "Start pose"): start it where a typical demonstration starts, as the benchmark does.
+    start_pose, _ = demonstration_start_pose(dataset_root, REPO_ID)
     results = {}
     for mode, label in (("svdd", "EgoAVFlow (SVDD views)"), ("prior", "HVI (prior views)")):
         print(f"[4/4] lerobot-eval --env.type=egoavflow --env.task={args.task}: {label}")
         eval_dir = work / f"eval_{mode}"
         shutil.rmtree(eval_dir, ignore_errors=True)
         results[label] = evaluate(
-            policy_dir, args.task, mode, args.eval_episodes, eval_dir, work / f"eval_{mode}.log"
+            policy_dir,
+            args.task,
+            mode,
+            args.eval_episodes,
+            eval_dir,
+            work / f"eval_{mode}.log",
+            start_pose.tolist(),
         )
 
     print(f"\nEgoAVFlow demo, task '{args.task}', {args.eval_episodes} episodes per method:")

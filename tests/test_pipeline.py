@@ -6,6 +6,7 @@ import json
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_egoavflow import demo
+from lerobot_egoavflow.benchmark import demonstration_start_pose
 from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
 
 
@@ -37,3 +38,7 @@ def test_main_job_runs_end_to_end(tmp_path):
     assert len(summary) == 2
     for metrics in summary.values():
         assert 0.0 <= metrics["pc_success"] <= 100.0
+    # lerobot-eval parsed the demonstrations' start pose into its env config (printed in its log).
+    start, _ = demonstration_start_pose(work / "dataset", demo.REPO_ID)
+    for mode in ("svdd", "prior"):
+        assert f"'wx_start_pose': [{float(start[0])!r}," in (work / f"eval_{mode}.log").read_text()
