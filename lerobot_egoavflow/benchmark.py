@@ -955,7 +955,8 @@ def write_outputs(out: Path, results: dict) -> None:
         f"Episodes per task and method: {cfg['n_episodes']} (seeds {EVAL_SEED_BASE}.."
         f"{EVAL_SEED_BASE + cfg['n_episodes'] - 1}, the same for every method); policy `{cfg['preset']}` "
         f"preset, {cfg['train_steps']} training steps on {cfg['n_demos']} simulated human demonstrations "
-        f"per task; wall time {results['wall_s'] / 60:.1f} min.\n\n",
+        f"per task; this invocation took {results['wall_s'] / 60:.1f} min (a resumed or aggregating "
+        "run counts only its own part; the stages' times are in the last table).\n\n",
         markdown_tables(results),
         timing_table(results),
         "\n![R_vis](r_vis.png)\n\n![failures](failures.png)\n\n",

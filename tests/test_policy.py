@@ -423,6 +423,20 @@ def test_svdd_mode_prefers_high_reward_viewpoints_and_keeps_candidates():
     assert min(gains) > 0, gains
 
 
+def test_settings_changed_on_a_policy_reach_its_ema_weights():
+    """The EMA copy samples at inference; a setting changed on the policy's config after construction
+    (as the benchmark switches view_sampling, or a user raises num_candidates) must reach it."""
+    cfg = features_config(view_sampling="svdd", prediction_type="epsilon", ddim_eta=1.0)
+    assert cfg.use_ema and cfg.num_candidates != 3
+    policy = EgoAVFlowPolicy(cfg)
+    policy.update()  # the EMA weights now serve inference
+    policy.eval()
+    policy.view_reward_builder = _target_reward(np.array([0.5, 0.5, 0.5]))
+    policy.config.num_candidates = 3
+    policy.predict_action_chunk(training_batch(cfg, batch_size=2), generator=torch.Generator().manual_seed(0))
+    assert policy.last_plan.candidates.shape[:3] == (cfg.num_inference_steps, 2, 3)
+
+
 def test_svdd_inpaints_the_current_camera_pose():
     pytest.importorskip("lerobot_egoavflow.svdd_sampler")
     cfg = features_config(num_candidates=3)

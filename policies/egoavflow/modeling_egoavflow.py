@@ -154,6 +154,11 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                 use_buffers=False,
             )
             self.ema.requires_grad_(False)
+            # AveragedModel deep-copies the sub-models, their config included: share the policy's, so
+            # a setting changed on a loaded policy (view_sampling, num_candidates, ...) reaches the
+            # weights that sample (_inference_models) too.
+            for model in self.ema.module.values():
+                model.config = config
         self.stats = NormalizationStats(
             {
                 STATE: (GRIPPER_POSE_DIM,),
