@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shlex
 import shutil
 import sys
@@ -1041,6 +1042,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--quick", action="store_true", help="tiny sizes, one task unless --tasks is given: minutes"
     )
     p.add_argument("--fresh", action="store_true", help="delete the results folder first")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads of the in-process evaluation (default: OMP_NUM_THREADS, else 1, as the "
+        "training subprocess). Another count changes torch's summation order, so the sampled plans "
+        "and an episode's figures can differ in detail",
+    )
     p.add_argument("--tasks", nargs="+", choices=TASK_NAMES, help=f"default: all ({' '.join(TASK_NAMES)})")
     p.add_argument("--methods", nargs="+", choices=METHODS, help=f"default: {' '.join(METHODS)}")
     p.add_argument("--demos", type=int, help=f"human demonstrations per task (default {d.n_demos})")
@@ -1101,10 +1110,27 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
     return replace(base, **{k: v for k, v in overrides.items() if v is not None and k in names})
 
 
+def evaluation_threads(threads: int | None) -> int:
+    """``--threads``, else ``OMP_NUM_THREADS``, else 1 (the stages' subprocesses' setting)."""
+    if threads is None:
+        value = os.environ.get("OMP_NUM_THREADS", "1")
+        if not value.strip().isdigit():
+            raise ValueError(f"OMP_NUM_THREADS={value!r} is not a thread count; pass --threads")
+        threads = int(value)
+    if threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {threads}")
+    return threads
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     config = config_from_args(args)
+    import torch
+
+    # One process per task on a 2-core machine oversubscribes it at torch's default thread count
+    # (an evaluation episode took 4-5 times longer); alone, one thread is as fast as two.
+    torch.set_num_threads(evaluation_threads(args.threads))
     if args.fresh and args.out.exists():
         shutil.rmtree(args.out)
     command = shlex.join(["egoavflow-benchmark", *argv])

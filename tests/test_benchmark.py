@@ -315,3 +315,17 @@ def test_quick_benchmark_resumes_and_refuses_other_settings(quick_run):
 
     with pytest.raises(ValueError, match=r"config\.json.*train_steps"):
         benchmark.main(["--quick", "--out", str(out), "--steps", "3"])
+
+
+def test_evaluation_threads_default_to_the_stages_setting(monkeypatch):
+    from lerobot_egoavflow.benchmark import evaluation_threads
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert evaluation_threads(None) == 1 and evaluation_threads(2) == 2
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert evaluation_threads(None) == 3
+    monkeypatch.setenv("OMP_NUM_THREADS", "two")
+    with pytest.raises(ValueError, match="OMP_NUM_THREADS='two'"):
+        evaluation_threads(None)
+    with pytest.raises(ValueError, match="--threads must be >= 1"):
+        evaluation_threads(0)
