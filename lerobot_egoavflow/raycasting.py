@@ -229,8 +229,6 @@ class StepwiseMeshOcclusion:
         self.num_threads = num_threads
         self.box_lo_t3 = vertices_tv3.min(axis=1) - _AABB_PAD
         self.box_hi_t3 = vertices_tv3.max(axis=1) + _AABB_PAD
-        self.box_lo_3t = np.ascontiguousarray(self.box_lo_t3.T)
-        self.box_hi_3t = np.ascontiguousarray(self.box_hi_t3.T)
         # Each step's 26-DOP (padded like the boxes, whose slabs are its first three).
         proj_tvd = vertices_tv3 @ _DOP_DIRECTIONS.T
         pad_d = _AABB_PAD * np.linalg.norm(_DOP_DIRECTIONS, axis=1)

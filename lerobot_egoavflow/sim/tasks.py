@@ -5,7 +5,7 @@ complementary sets of viewpoints (the paper's point: no fixed camera keeps the o
 
 * ``shelf``: a low board on two side panels, open towards the WidowX and away from it. Its board
   hides the object from above, its panels from the sides: only low views along its axis see in
-  (spray and towel: a lower board, see ``_FIXTURE_ARGS``).
+  (spray and towel: a lower board, see ``_TASKS``).
 * ``crate``: a basket whose far and side rims stand well above the object (a low lip on the WidowX
   side lets the gripper in): only views from above see in.
 * ``drawer``: an open drawer pulled out of a cabinet towards the WidowX; the cabinet front and the
@@ -246,11 +246,26 @@ def _towel() -> TaskObject:
     )
 
 
+# Per task: description, object, start and goal fixture as (kind, site) or (kind, site, keyword
+# arguments of the fixture builder); fixtures without arguments keep the builders' defaults.
+#
+# Why spray and towel have a lower shelf board: with the camera arm behind the WidowX (where the
+# demonstrator stood) both arms look into every fixture from the same side, and the goal crate's or
+# drawer's low lip faces that side. Under a board 6 cm over the object, 3 of its 4 points stayed
+# visible, even while the gripper lifts it 1.5 cm to slide it out, from views up to about 33 (spray)
+# or 18 (towel) degrees below level, straight on; so one view above and beside the WidowX's shoulder
+# saw the object under the shelf, on the way and in the goal, and the best fixed camera succeeded on
+# 86 % (spray) and 92 % (towel) of 50 seeds. A board 3 cm over the spray (4 cm over the towel)
+# leaves about 11 (10) degrees for the lifted object, and no fixed view keeps 3 of 4 points from
+# there through the carry into the goal (on 5 calibration seeds). The towel's board is the lowest
+# that leaves the oracle's camera a view of every step (3 cm left a step or two unseen on 4 of 6
+# seeds). The doll's and the toilet paper's fixtures are unchanged: no fixed view kept those tasks
+# visible.
 _TASKS = {
     "spray": (
         "put the spray bottle from the shelf into the crate",
         _spray,
-        ("shelf", "left"),
+        ("shelf", "left", {"clearance": 0.03}),
         ("crate", "right"),
     ),
     "doll": (
@@ -265,8 +280,19 @@ _TASKS = {
         ("crate", "left"),
         ("shelf", "right"),
     ),
-    "towel": ("put the towel from the shelf into the drawer", _towel, ("shelf", "right"), ("drawer", "left")),
+    "towel": (
+        "put the towel from the shelf into the drawer",
+        _towel,
+        ("shelf", "right", {"clearance": 0.04}),
+        ("drawer", "left"),
+    ),
 }
+
+
+def _build_fixture(spec: tuple, obj: TaskObject, role: str) -> tuple[Fixture, FixtureSlot]:
+    """The fixture of a ``_TASKS`` spec ``(kind, site[, kwargs])``, named ``<role>_<kind>``."""
+    kind, site, *kwargs = spec
+    return _FIXTURES[kind](site, obj, f"{role}_{kind}", **(kwargs[0] if kwargs else {}))
 
 
 # Where the Z1 stands, per task, when not at its config's default (marker frame, metres). A camera
@@ -274,26 +300,6 @@ _TASKS = {
 # shelf is on the left, so its camera arm stands to the right (measured: oracle success on 3 seeds
 # 1/3 at the default, 3/3 here; the other tasks succeed from the default).
 _Z1_BASE_XYZ = {"doll": (0.30, -0.75, -0.20)}
-
-# Per-task fixture dimensions (keyword arguments of the fixture builders), keyed by (task, "start"
-# or "goal"); fixtures not listed keep the builders' defaults, as first designed.
-#
-# Why spray and towel have a lower shelf board: with the camera arm behind the WidowX (where the
-# demonstrator stood) both arms look into every fixture from the same side, and the goal crate's or
-# drawer's low lip faces that side. Under a board 6 cm over the object, 3 of its 4 points stayed
-# visible, even while the gripper lifts it 1.5 cm to slide it out, from views up to about 33 (spray)
-# or 18 (towel) degrees below level, straight on; so one view above and beside the WidowX's shoulder
-# saw the object under the shelf, on the way and in the goal, and the best fixed camera succeeded on
-# 86 % (spray) and 92 % (towel) of 50 seeds. A board 3 cm over the spray (4 cm over the towel)
-# leaves about 11 (10) degrees for the lifted object, and no fixed view keeps 3 of 4 points from
-# there through the carry into the goal (on 5 calibration seeds). The towel's board is the lowest
-# that leaves the oracle's camera a view of every step (3 cm left a step or two unseen on 4 of 6
-# seeds). The doll's and the toilet paper's fixtures are unchanged: no fixed view kept those tasks
-# visible.
-_FIXTURE_ARGS: dict[tuple[str, str], dict[str, float]] = {
-    ("spray", "start"): {"clearance": 0.03},
-    ("towel", "start"): {"clearance": 0.04},
-}
 
 
 @dataclass(frozen=True)
@@ -313,15 +319,11 @@ class Task:
             raise ValueError(f"unknown task {name!r}; tasks are {list(TASK_NAMES)}")
         self.name = name
         self.config = config or TaskConfig()
-        description, make_object, (start_kind, start_site), (goal_kind, goal_site) = _TASKS[name]
+        description, make_object, start_spec, goal_spec = _TASKS[name]
         self.description = description
         self.object = make_object()
-        start_fixture, self.start_slot = _FIXTURES[start_kind](
-            start_site, self.object, f"start_{start_kind}", **_FIXTURE_ARGS.get((name, "start"), {})
-        )
-        goal_fixture, self.goal_slot = _FIXTURES[goal_kind](
-            goal_site, self.object, f"goal_{goal_kind}", **_FIXTURE_ARGS.get((name, "goal"), {})
-        )
+        start_fixture, self.start_slot = _build_fixture(start_spec, self.object, "start")
+        goal_fixture, self.goal_slot = _build_fixture(goal_spec, self.object, "goal")
         self.fixtures = (start_fixture, goal_fixture)
         self.T_marker_z1_base = Z1_D435.T_marker_base  # the camera arm's base (calibration, marker frame)
         if name in _Z1_BASE_XYZ:
