@@ -36,7 +36,7 @@ _AABB_PAD = 1e-3
 
 # The 13 slab directions of a 26-DOP (a cube's face, edge and corner directions, not normalised): the
 # robot's bound for culling segments, much tighter than its box (an arm fills little of its box).
-_DOP_DIRECTIONS = np.array(
+DOP_DIRECTIONS = np.array(
     [
         *([1, 0, 0], [0, 1, 0], [0, 0, 1]),
         *([1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1], [0, 1, -1]),
@@ -45,7 +45,7 @@ _DOP_DIRECTIONS = np.array(
     dtype=np.float64,
 )
 # Bit i of a DOP code: below slab i; bit 13 + i: above it (as float64 weights: their sums are exact).
-_DOP_BIT_WEIGHTS = 2.0 ** np.arange(2 * len(_DOP_DIRECTIONS))
+_DOP_BIT_WEIGHTS = 2.0 ** np.arange(2 * len(DOP_DIRECTIONS))
 
 
 @cache
@@ -111,14 +111,14 @@ def occluded_query(
 def dop_codes(
     points_3n: np.ndarray, lo_dn: np.ndarray, hi_dn: np.ndarray, out_2dn: np.ndarray | None = None
 ) -> np.ndarray:
-    """Which slabs ``lo_i <= x . n_i <= hi_i`` of a 26-DOP (:data:`_DOP_DIRECTIONS`) points ``(3, n)``
+    """Which slabs ``lo_i <= x . n_i <= hi_i`` of a 26-DOP (:data:`DOP_DIRECTIONS`) points ``(3, n)``
     lie outside, as ``(n,)`` uint32 bits: bit ``i`` below slab ``i``, bit ``13 + i`` above it.
 
     When the codes of a segment's two ends share a bit, both lie beyond the same face plane, so the
     segment misses the DOP and every triangle inside it. ``lo``/``hi`` broadcast against ``(13, n)``;
     ``out_2dn`` is an optional ``(26, n)`` float64 scratch buffer.
     """
-    proj = _DOP_DIRECTIONS @ points_3n
+    proj = DOP_DIRECTIONS @ points_3n
     sides = np.empty((2 * len(proj), proj.shape[1])) if out_2dn is None else out_2dn
     np.less(proj, lo_dn, out=sides[: len(proj)], casting="unsafe")  # 1.0 or 0.0
     np.greater(proj, hi_dn, out=sides[len(proj) :], casting="unsafe")
@@ -230,8 +230,8 @@ class StepwiseMeshOcclusion:
         self.box_lo_t3 = vertices_tv3.min(axis=1) - _AABB_PAD
         self.box_hi_t3 = vertices_tv3.max(axis=1) + _AABB_PAD
         # Each step's 26-DOP (padded like the boxes, whose slabs are its first three).
-        proj_tvd = vertices_tv3 @ _DOP_DIRECTIONS.T
-        pad_d = _AABB_PAD * np.linalg.norm(_DOP_DIRECTIONS, axis=1)
+        proj_tvd = vertices_tv3 @ DOP_DIRECTIONS.T
+        pad_d = _AABB_PAD * np.linalg.norm(DOP_DIRECTIONS, axis=1)
         self.dop_lo_td, self.dop_hi_td = proj_tvd.min(axis=1) - pad_d, proj_tvd.max(axis=1) + pad_d
         lo, hi = self.box_lo_t3.min(axis=0), self.box_hi_t3.max(axis=0)
         self.center = (lo + hi) / 2

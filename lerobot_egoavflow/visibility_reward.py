@@ -17,14 +17,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 import trimesh
 
 from lerobot_egoavflow.geometry import PinholeCamera, make_transform, rotvec_to_matrix
 from lerobot_egoavflow.raycasting import (
+    DOP_DIRECTIONS,
     MeshOcclusion,
     StepwiseMeshOcclusion,
-    dop_codes,
     occluded_query,
 )
 
@@ -59,6 +60,14 @@ class RewardConfig:
                 "RewardConfig.n_perturb must be >= 0 and num_threads >= 1, "
                 f"got {self.n_perturb}, {self.num_threads}"
             )
+
+
+# The per-pose and per-segment work runs in compiled loops (numba), one pass over the segments: as
+# numpy array operations (about 130 per call, bound by their memory traffic and call overhead) it
+# cost about as much as Embree's traversal itself. The kernels use IEEE arithmetic in the operation
+# order their docstrings give (no fastmath: no reassociation, no fused multiply-adds), so every number
+# is bit-identical to those numpy expressions; error_model="numpy": x / 0 gives inf, as numpy does.
+_kernel = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
 # --- the terms, each the paper's formula, batched over candidates -------------------------------------
@@ -133,23 +142,58 @@ def perturbation_rotations(n_steps: int, config: RewardConfig) -> tuple[np.ndarr
 
 
 def perturbation_factors(dR_tj33: np.ndarray) -> np.ndarray:
-    """The right factors of :func:`compose_rotations`, nominal first: ``(T, 3, 3 (1 + J))`` with
-    ``[t, i, 3 p + l] = dR_p[t][i, l]``, ``dR_0 = I`` and ``dR_p = dR_tj33[:, p - 1]``."""
+    """The right factors of :func:`compose_rotations`, nominal first: ``(T, 1 + J, 3, 3)`` with
+    ``dR_0 = I`` and ``dR_p = dR_tj33[:, p - 1]``."""
     T = dR_tj33.shape[0]
-    dR_tp33 = np.concatenate([np.broadcast_to(np.eye(3), (T, 1, 3, 3)), dR_tj33], axis=1)
-    return np.ascontiguousarray(dR_tp33.transpose(0, 2, 1, 3).reshape(T, 3, -1))
+    return np.concatenate([np.broadcast_to(np.eye(3), (T, 1, 3, 3)), dR_tj33], axis=1)
 
 
-def compose_rotations(R_tm33: np.ndarray, dR_t3p3: np.ndarray) -> np.ndarray:
-    """``R_m dR_p`` for every candidate ``m`` and perturbation ``p`` at every step: ``(T, M, 3, P, 3)``.
+def perturbation_offsets(dpos_tj3: np.ndarray) -> np.ndarray:
+    """The centre offsets of :func:`perturbed_centres`, nominal (zero) first: ``(1 + J, T, 3)``."""
+    return np.concatenate([np.zeros((1, *dpos_tj3.shape[::2])), np.swapaxes(dpos_tj3, 0, 1)])
 
-    One BLAS product ``(3M, 3) @ (3, 3P)`` per step instead of ``M P`` 3x3 products (ten times
-    faster). Every composition in this module goes through here, so the reward's perturbed poses and
-    :func:`perturb_poses`' agree bit for bit.
+
+@_kernel
+def _compose_kernel(R_tm33, dR_tp33, out_mpt33):
+    T, M = R_tm33.shape[:2]
+    for m in range(M):
+        for p in range(dR_tp33.shape[1]):
+            for t in range(T):
+                for i in range(3):
+                    a0, a1, a2 = R_tm33[t, m, i, 0], R_tm33[t, m, i, 1], R_tm33[t, m, i, 2]
+                    for j in range(3):
+                        b0, b1, b2 = dR_tp33[t, p, 0, j], dR_tp33[t, p, 1, j], dR_tp33[t, p, 2, j]
+                        out_mpt33[m, p, t, i, j] = (a0 * b0 + a1 * b1) + a2 * b2
+
+
+@_kernel
+def _centres_kernel(c_mt3, dpos_pt3, out_mpt3):
+    M, T = c_mt3.shape[:2]
+    for m in range(M):
+        for p in range(dpos_pt3.shape[0]):
+            for t in range(T):
+                for j in range(3):
+                    out_mpt3[m, p, t, j] = c_mt3[m, t, j] + dpos_pt3[p, t, j]
+
+
+def perturbed_centres(c_mt3: np.ndarray, dpos_pt3: np.ndarray) -> np.ndarray:
+    """``c_m + dpos_p`` for every candidate ``m`` and offset ``p`` at every step: ``(M, P, T, 3)``."""
+    M, T = c_mt3.shape[:2]
+    out = np.empty((M, len(dpos_pt3), T, 3))
+    _centres_kernel(np.asarray(c_mt3, dtype=np.float64), np.ascontiguousarray(dpos_pt3), out)
+    return out
+
+
+def compose_rotations(R_tm33: np.ndarray, dR_tp33: np.ndarray) -> np.ndarray:
+    """``R_m dR_p`` for every candidate ``m`` and perturbation ``p`` at every step: ``(M, P, T, 3, 3)``.
+
+    Each entry summed as ``(a_0 b_0 + a_1 b_1) + a_2 b_2``. Every composition in this module goes
+    through here, so the reward's perturbed poses and :func:`perturb_poses`' agree bit for bit.
     """
     T, M = R_tm33.shape[:2]
-    out = np.matmul(np.ascontiguousarray(R_tm33).reshape(T, 3 * M, 3), dR_t3p3)
-    return out.reshape(T, M, 3, -1, 3)
+    out = np.empty((M, dR_tp33.shape[1], T, 3, 3))
+    _compose_kernel(np.ascontiguousarray(R_tm33, dtype=np.float64), np.ascontiguousarray(dR_tp33), out)
+    return out
 
 
 def perturb_poses(
@@ -157,10 +201,8 @@ def perturb_poses(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rotations ``(M, T, 3, 3)`` and centres ``(M, T, 3)`` to ``(M, 1 + J, T, ...)``: index 0 the
     poses themselves, 1..J the perturbed ones (``R dR``, ``c + dpos``)."""
-    R_tmp33 = compose_rotations(np.swapaxes(R_mt33, 0, 1), perturbation_factors(dR_tj33))
-    R_all = R_tmp33.transpose(1, 3, 0, 2, 4)
-    c_all = np.concatenate([c_mt3[:, None], c_mt3[:, None] + np.swapaxes(dpos_tj3, 0, 1)[None]], axis=1)
-    return R_all, c_all
+    R_all = compose_rotations(np.swapaxes(R_mt33, 0, 1), perturbation_factors(dR_tj33))
+    return R_all, perturbed_centres(c_mt3, perturbation_offsets(dpos_tj3))
 
 
 def perturb_camera_poses(
@@ -175,57 +217,39 @@ def perturb_camera_poses(
 
 # --- the per-replan reward --------------------------------------------------------------------------
 
-
-# The 9-D pose's rotation components a (3:6) and b (6:9), each twice: rows x0 x1 x2 x0 x1 x2 make the
-# cross product (x cross b)_j = x_{j+1} b_{j+2} - x_{j+2} b_{j+1} three operations on shifted views.
-_A2_B2_ROWS = np.array([3, 4, 5, 3, 4, 5, 6, 7, 8, 6, 7, 8])
-
-
-def _rotations_tm33(camera_pose_mt9: np.ndarray) -> np.ndarray:
-    """:func:`rot6d_to_matrix` of the poses ``(M, T, 9)`` as ``(T, M, 3, 3)``, bit-identical to it.
-
-    Gram-Schmidt on component-major ``(3, T, M)`` arrays: about 20 numpy operations for all poses
-    rather than ``np.cross``'s and ``np.linalg.norm``'s overhead (norms summed in their order).
-    """
-    ab = camera_pose_mt9.transpose(2, 1, 0).take(_A2_B2_ROWS, axis=0)  # (12, T, M)
-    a2, b2 = ab[:6], ab[6:]
-    R_tm33 = np.empty((*ab.shape[1:], 3, 3))
-    x, y, z = (R_tm33[..., l].transpose(2, 0, 1) for l in range(3))  # the columns, (3, T, M) views
-    sq = np.square(a2[:3])
-    n = np.add(sq[0], sq[1])
-    n += sq[2]
-    np.maximum(np.sqrt(n, out=n), 1e-9, out=n)
-    x2 = np.divide(a2, n, out=a2)
-    np.multiply(x2[1:4], b2[2:5], out=z)
-    z -= np.multiply(x2[2:5], b2[1:4], out=sq)
-    np.square(z, out=sq)
-    np.add(sq[0], sq[1], out=n)
-    n += sq[2]
-    np.maximum(np.sqrt(n, out=n), 1e-9, out=n)
-    z /= n
-    z2 = np.concatenate([z, z])
-    np.multiply(z2[1:4], x2[2:5], out=y)
-    y -= np.multiply(z2[2:5], x2[1:4], out=sq)
-    x[...] = x2[:3]
-    return R_tm33
-
-
-def _count_per_pose(visible_nk: np.ndarray, T: int) -> np.ndarray:
-    """The number of visible segments of each of the ``B`` trajectories in ``(N, B * T)``: ``(B,)``."""
-    per_camera_k = np.add.reduce(
-        visible_nk.view(np.uint8), axis=0, dtype=np.uint16 if len(visible_nk) < 2**16 else np.intp
-    )
-    return np.add.reduce(per_camera_k.reshape(-1, T), axis=-1, dtype=np.intp)
-
-
 # Cameras at most this far (metres, along each axis) outside the box of the query points and the
 # robot's step boxes trace the robot's rays unclipped (StepwiseMeshOcclusion.rays_blocked_unclipped:
 # no slab test); the others clipped. A larger reach spaces the robot's BVH copies wider, which
 # costs float32 resolution: at 0.5 m the copies stay within the same float32 binade as clipped ones.
 _UNCLIPPED_REACH = 0.5
 
-# A query gathers its rays when fewer than this fraction of the segments are live (_query_rays).
-_GATHER_BELOW = 0.75
+
+@_kernel
+def _rotations_kernel(v_mt9: np.ndarray, out_tm33: np.ndarray) -> None:
+    M, T = v_mt9.shape[:2]
+    for m in range(M):
+        for t in range(T):
+            a0, a1, a2 = v_mt9[m, t, 3], v_mt9[m, t, 4], v_mt9[m, t, 5]
+            b0, b1, b2 = v_mt9[m, t, 6], v_mt9[m, t, 7], v_mt9[m, t, 8]
+            n = max(np.sqrt((a0 * a0 + a1 * a1) + a2 * a2), 1e-9)
+            x0, x1, x2 = a0 / n, a1 / n, a2 / n
+            z0, z1, z2 = x1 * b2 - x2 * b1, x2 * b0 - x0 * b2, x0 * b1 - x1 * b0
+            n = max(np.sqrt((z0 * z0 + z1 * z1) + z2 * z2), 1e-9)
+            z0, z1, z2 = z0 / n, z1 / n, z2 / n
+            R = out_tm33[t, m]
+            R[0, 0], R[1, 0], R[2, 0] = x0, x1, x2
+            R[0, 1], R[1, 1], R[2, 1] = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
+            R[0, 2], R[1, 2], R[2, 2] = z0, z1, z2
+
+
+def _rotations_tm33(camera_pose_mt9: np.ndarray) -> np.ndarray:
+    """:func:`rot6d_to_matrix` of the poses ``(M, T, 9)`` as ``(T, M, 3, 3)``, bit-identical to it:
+    Gram-Schmidt with norms summed as ``np.linalg.norm`` sums them, ``(x^2 + y^2) + z^2``, clamped
+    at 1e-9, and ``np.cross``'s products."""
+    M, T = camera_pose_mt9.shape[:2]
+    out = np.empty((T, M, 3, 3))
+    _rotations_kernel(camera_pose_mt9, out)
+    return out
 
 
 def _addition_threshold(addend: float, bound: float) -> float:
@@ -244,220 +268,280 @@ def _addition_threshold(addend: float, bound: float) -> float:
     return float(a)
 
 
-def _image_bounds(camera: PinholeCamera, margin_px: float) -> tuple[tuple[float, float, float], ...]:
-    """Per image axis ``(focal, lo, hi)``: with ``a = (x focal) (1 / z)``, the pixel ``u = a + c``
+def _image_bounds(camera: PinholeCamera, margin_px: float) -> np.ndarray:
+    """``(fx, u_lo, u_hi, fy, v_lo, v_hi)``: with ``a = (x f) (1 / z)``, the pixel ``u = a + c``
     satisfies ``margin <= u < size - margin`` exactly when ``lo <= a < hi`` (:func:`_addition_threshold`)."""
-    return tuple(
-        (focal, _addition_threshold(centre, margin_px), _addition_threshold(centre, size - margin_px))
-        for focal, centre, size in (
-            (camera.fx, camera.cx, camera.width),
-            (camera.fy, camera.cy, camera.height),
-        )
+    return np.array(
+        [
+            value
+            for focal, centre, size in (
+                (camera.fx, camera.cx, camera.width),
+                (camera.fy, camera.cy, camera.height),
+            )
+            for value in (
+                focal,
+                _addition_threshold(centre, margin_px),
+                _addition_threshold(centre, size - margin_px),
+            )
+        ]
     )
+
+
+class _Rays:
+    """Float32 rays for one Embree query, filled front to back (``n`` of them): origins and directions
+    ``(S, 3)``, far parameters ``(S,)``, and each ray's segment as a flat index into ``(N, K)``."""
+
+    def __init__(self, capacity: int):
+        self.origin_s3 = np.empty((capacity, 3), np.float32)
+        self.direction_s3 = np.empty((capacity, 3), np.float32)
+        self.tfar_s = np.empty(capacity, np.float32)
+        self.segment_s = np.empty(capacity, np.intp)
+        self.n = 0
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        n = self.n
+        return self.origin_s3[:n], self.direction_s3[:n], self.tfar_s[:n], self.segment_s[:n]
 
 
 class _SegmentLayout:
-    """Per-replan arrays for ``K = B * T`` camera poses (B per step), stored component-major.
+    """Per-replan buffers for the ``N x K`` segments of ``K = B * T`` camera poses (B per step,
+    ``k = b * T + t``; segment ``s = n K + k``), allocated once per replan and batch size. The
+    trajectories come in groups of ``P`` (a candidate and its perturbations), the group's first the
+    nominal one."""
 
-    Segment quantities are ``(3, N, K)`` or ``(N, K)`` with the camera index ``k = b * T + t``
-    innermost: per-camera quantities ``(3, K)`` broadcast along the outer axes, so every numpy
-    operation runs on long contiguous rows (numpy's short inner loops over 3 components or N points
-    are what made the straightforward layout slow). The pass writes into buffers allocated here once
-    per replan rather than into fresh temporaries, and rays go to Embree in this order as views of
-    them (measured: the order of the rays does not change Embree's time here). Temporaries are one
-    component, ``(N, K)``, wide: the pass is bound by memory traffic, and the smaller footprint beat
-    ``(3, N, K)`` temporaries by 30-60 us a call at M = 10, J = 5 (fewer, larger operations).
-    """
-
-    def __init__(self, q_tn3: np.ndarray, B: int, robot: StepwiseMeshOcclusion | None):
+    def __init__(self, q_tn3: np.ndarray, B: int, P: int, robot: StepwiseMeshOcclusion | None):
         T, N = q_tn3.shape[:2]
         K = B * T
         self.num_steps = T
-        self.q_3nk = np.ascontiguousarray(np.tile(q_tn3.transpose(2, 1, 0), (1, 1, B)))
-        self.d_3nk = np.empty((3, N, K))
-        self.length_nk, self.tfar_nk = np.empty((N, K)), np.empty((N, K))
-        self.scratch_3nk = np.empty((3, N, K))  # three (N, K) temporaries
-        self.d32_3nk, self.origin32_3nk = np.empty((3, N, K), np.float32), np.empty((3, N, K), np.float32)
-        self.tfar32_nk = np.empty((N, K), np.float32)
-        self.visible_nk, self.live_nk = np.empty((N, K), dtype=bool), np.empty((N, K), dtype=bool)
-        self.checks_5nk = np.empty((5, N, K), dtype=bool)
-        if robot is not None:
-            # Each camera's shift into its step's BVH cell.
-            self.shift_3k = np.ascontiguousarray(np.tile(robot.shift_t3.T, (1, B)))
-            # Each camera's step DOP and each point's DOP code (see _robot_rays).
-            self.dop_lo_dk, self.dop_hi_dk = (
-                np.tile(x.T, (1, B)) for x in (robot.dop_lo_td, robot.dop_hi_td)
-            )
-            steps_nt = np.broadcast_to(np.arange(T), (N, T))
-            point_code_nt = robot.dop_codes(q_tn3.transpose(1, 0, 2).reshape(-1, 3), steps_nt.reshape(-1))
-            self.point_code_nk = np.tile(point_code_nt.reshape(N, T), (1, B))
-            self.camera_sides_2dk = np.empty((2 * len(self.dop_lo_dk), K))
-            self.shared_code_nk = np.empty((N, K), dtype=np.uint32)
-            self.robot_live_nk = np.empty((N, K), dtype=bool)
+        self.visible_nk = np.empty((N, K), dtype=bool)
+        self.length_mtn = np.empty((B // P, T, N))  # |q - c| of the nominal trajectories
+        self.scene = _Rays(N * K)
+        self.robot = _Rays(N * K if robot is not None else 0)
+        # The live segments of cameras outside the unclipped box: float64 vectors q - c and far
+        # parameters for the clipped robot rays.
+        self.clipped_s = np.empty(N * K if robot is not None else 0, np.intp)
+        self.clipped_d_s3 = np.empty((len(self.clipped_s), 3))
+        self.clipped_tfar_s = np.empty(len(self.clipped_s))
+        self.n_clipped = 0
+        self.counts_b = np.empty(B, np.intp)
+        self.c_k3 = np.empty((K, 3))  # the last pass's camera centres
+        if robot is not None:  # each point's DOP code against its step's DOP (see _segments_in_view)
+            steps = np.repeat(np.arange(T), N)
+            self.point_code_tn = robot.dop_codes(q_tn3.reshape(-1, 3), steps).reshape(T, N).astype(np.int64)
 
 
-def _camera_coordinate(
-    R_33k: np.ndarray, d_3nk: np.ndarray, l: int, out_nk: np.ndarray, tmp_nk: np.ndarray
-) -> np.ndarray:
-    """Component ``l`` of ``p = R^T (q - c)``: ``(d_0 R_0l + d_1 R_1l) + d_2 R_2l``, ``(N, K)``."""
-    np.multiply(R_33k[0, l], d_3nk[0], out=out_nk)
-    out_nk += np.multiply(R_33k[1, l], d_3nk[1], out=tmp_nk)
-    out_nk += np.multiply(R_33k[2, l], d_3nk[2], out=tmp_nk)
-    return out_nk
+@_kernel
+def _segment_kernel(
+    q_tn3, c_k3, R_k33, P, bounds, surface_eps, scene_center, robot_on, shift_t3, unclipped_lo,
+    unclipped_hi, dop_lo_td, dop_hi_td, point_code_tn,
+    visible_nk, length_mtn, scene_origin, scene_direction, scene_tfar, scene_segment,
+    robot_origin, robot_direction, robot_tfar, robot_segment, clipped_s, clipped_d, clipped_tfar,
+):  # fmt: skip
+    T, N = q_tn3.shape[:2]
+    K = c_k3.shape[0]
+    fx, u_lo, u_hi, fy, v_lo, v_hi = bounds[0], bounds[1], bounds[2], bounds[3], bounds[4], bounds[5]
+    n_scene = n_robot = n_clipped = 0
+    for k in range(K):
+        b, t = k // T, k % T
+        nominal = b % P == 0
+        c0, c1, c2 = c_k3[k, 0], c_k3[k, 1], c_k3[k, 2]
+        s0 = np.float32(c0 - scene_center[0])
+        s1 = np.float32(c1 - scene_center[1])
+        s2 = np.float32(c2 - scene_center[2])
+        far = False
+        code = 0
+        r0 = r1 = r2 = np.float32(0.0)
+        if robot_on:
+            r0 = np.float32(c0 + shift_t3[t, 0])
+            r1 = np.float32(c1 + shift_t3[t, 1])
+            r2 = np.float32(c2 + shift_t3[t, 2])
+            far = (
+                c0 < unclipped_lo[0] or c1 < unclipped_lo[1] or c2 < unclipped_lo[2]
+                or c0 > unclipped_hi[0] or c1 > unclipped_hi[1] or c2 > unclipped_hi[2]
+            )  # fmt: skip
+            # DOP_DIRECTIONS is a compile-time constant here: its 0 / +-1 products fold away.
+            for i in range(len(DOP_DIRECTIONS)):  # branch-free: the sides are hard to predict
+                p = (DOP_DIRECTIONS[i, 0] * c0 + DOP_DIRECTIONS[i, 1] * c1) + DOP_DIRECTIONS[i, 2] * c2
+                code |= (np.int64(p < dop_lo_td[t, i]) << i) | (np.int64(p > dop_hi_td[t, i]) << (13 + i))
+        for n in range(N):
+            d0, d1, d2 = q_tn3[t, n, 0] - c0, q_tn3[t, n, 1] - c1, q_tn3[t, n, 2] - c2
+            length = np.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
+            if nominal:
+                length_mtn[b // P, t, n] = length
+            z = (R_k33[k, 0, 2] * d0 + R_k33[k, 1, 2] * d1) + R_k33[k, 2, 2] * d2
+            visible = False
+            if z > 0.0:
+                inv_z = 1.0 / z
+                u = (((R_k33[k, 0, 0] * d0 + R_k33[k, 1, 0] * d1) + R_k33[k, 2, 0] * d2) * fx) * inv_z
+                if u >= u_lo and u < u_hi:
+                    v = (((R_k33[k, 0, 1] * d0 + R_k33[k, 1, 1] * d1) + R_k33[k, 2, 1] * d2) * fy) * inv_z
+                    visible = v >= v_lo and v < v_hi
+            visible_nk[n, k] = visible
+            tfar = 1.0 - surface_eps / length
+            if not (visible and tfar > 0.0):
+                continue  # out of view, or too short to be blocked
+            s = n * K + k
+            e0, e1, e2, f = np.float32(d0), np.float32(d1), np.float32(d2), np.float32(tfar)
+            scene_origin[n_scene, 0], scene_origin[n_scene, 1], scene_origin[n_scene, 2] = s0, s1, s2
+            scene_direction[n_scene, 0], scene_direction[n_scene, 1], scene_direction[n_scene, 2] = e0, e1, e2
+            scene_tfar[n_scene], scene_segment[n_scene] = f, s
+            n_scene += 1
+            if not robot_on:
+                continue
+            if far:
+                clipped_s[n_clipped] = s
+                clipped_d[n_clipped, 0], clipped_d[n_clipped, 1], clipped_d[n_clipped, 2] = d0, d1, d2
+                clipped_tfar[n_clipped] = tfar
+                n_clipped += 1
+            elif point_code_tn[t, n] & code == 0:  # the ends do not lie beyond one DOP face plane
+                robot_origin[n_robot, 0], robot_origin[n_robot, 1], robot_origin[n_robot, 2] = r0, r1, r2
+                robot_direction[n_robot, 0], robot_direction[n_robot, 1] = e0, e1
+                robot_direction[n_robot, 2] = e2
+                robot_tfar[n_robot], robot_segment[n_robot] = f, s
+                n_robot += 1
+    return n_scene, n_robot, n_clipped
+
+
+@_kernel
+def _clear_blocked_kernel(visible_s, blocked_r, segment_r):
+    for r in range(blocked_r.shape[0]):
+        if blocked_r[r]:
+            visible_s[segment_r[r]] = False
+
+
+@_kernel
+def _keep_visible_kernel(visible_s, origin, direction, tfar, segment, n):
+    """Drop the rays whose segment is no longer visible, in place; returns how many are kept."""
+    kept = 0
+    for r in range(n):
+        if visible_s[segment[r]]:
+            for j in range(3):
+                origin[kept, j] = origin[r, j]
+                direction[kept, j] = direction[r, j]
+            tfar[kept], segment[kept] = tfar[r], segment[r]
+            kept += 1
+    return kept
+
+
+@_kernel
+def _count_kernel(visible_nk, T, counts_b):
+    """The number of visible segments of each trajectory ``b`` (its ``N x T`` segments)."""
+    N, K = visible_nk.shape
+    for b in range(K // T):
+        count = 0
+        for n in range(N):
+            for t in range(b * T, (b + 1) * T):
+                count += visible_nk[n, t]
+        counts_b[b] = count
+
+
+# Stand-ins for the kernel's robot and scene arguments when there is no robot or scene.
+_NO_ROBOT = (
+    np.zeros((1, 1), np.int64),
+    np.zeros((1, 3)),
+    np.zeros(3),
+    np.zeros(3),
+    np.zeros((1, len(DOP_DIRECTIONS))),
+    np.zeros((1, len(DOP_DIRECTIONS))),
+)
+_ORIGIN = np.zeros(3)
 
 
 def _segments_in_view(
-    w: _SegmentLayout, c_3k: np.ndarray, R_33k: np.ndarray, image_bounds: tuple[tuple[float, ...], ...]
-) -> np.ndarray:
-    """f for every segment into ``w.visible_nk``, with the segment vectors ``q - c`` in ``w.d_3nk``.
+    w: _SegmentLayout,
+    q_tn3: np.ndarray,
+    c_k3: np.ndarray,
+    R_k33: np.ndarray,
+    P: int,
+    image_bounds: np.ndarray,
+    surface_eps: float,
+    scene: MeshOcclusion | None,
+    robot: StepwiseMeshOcclusion | None,
+) -> None:
+    """One pass over the segments ``q_{t,i} - c_k`` of camera poses ``c_k3``, ``R_k33`` (marker frame;
+    trajectories in groups of ``P``, see :class:`_SegmentLayout`):
 
-    The arithmetic of :meth:`PinholeCamera.sees` on ``p = R^T (q - c)``, operation for operation
-    (``u = x fx / z + cx`` as ``(x fx) (1 / z) + cx``), so that no point at the image border flips;
-    the last addition is folded into the bounds (:func:`_image_bounds`).
+    - ``w.visible_nk``: f, :meth:`PinholeCamera.sees` on ``p = R^T (q - c)`` operation for operation
+      (``p_l = (d_0 R_0l + d_1 R_1l) + d_2 R_2l``, ``u = (x fx) (1 / z)`` against the folded bounds
+      of :func:`_image_bounds`), so that no point at the image border flips;
+    - ``w.length_mtn``: ``|q - c|`` of the nominal poses (every ``P``-th trajectory), summed as
+      ``np.linalg.norm`` sums it (R_close's distances);
+    - ``w.scene``: the scene's rays (:meth:`MeshOcclusion.rays_blocked`'s, float32, far parameter
+      ``1 - eps / |q - c|``) of the live segments: in view and longer than ``surface_eps``;
+    - ``w.robot``: the robot's unclipped rays (:meth:`StepwiseMeshOcclusion.rays_blocked_unclipped`'s)
+      of the live segments of cameras inside the unclipped box, unless both ends lie beyond the same
+      face plane of the step's 26-DOP (:meth:`StepwiseMeshOcclusion.segments_miss_dop`: such a
+      segment misses every triangle of the step; the points' codes are computed once per replan);
+    - the live segments of the other cameras, for the clipped robot rays.
     """
-    d = np.subtract(w.q_3nk, c_3k[:, None], out=w.d_3nk)
-    a, inv_z, tmp = w.scratch_3nk
-    checks = w.checks_5nk  # z > 0, u >= m, v >= m, u < W - m, v < H - m
-    z = _camera_coordinate(R_33k, d, 2, inv_z, tmp)
-    np.greater(z, 0.0, out=checks[0])
-    np.reciprocal(z, out=inv_z)  # read only where z > 0
-    for l, (focal, lo, hi) in enumerate(image_bounds):
-        _camera_coordinate(R_33k, d, l, a, tmp)
-        a *= focal
-        a *= inv_z
-        np.greater_equal(a, lo, out=checks[1 + l])
-        np.less(a, hi, out=checks[3 + l])
-    return np.logical_and.reduce(checks, axis=0, out=w.visible_nk)
-
-
-def _segment_lengths(w: _SegmentLayout, surface_eps: float) -> tuple[np.ndarray, np.ndarray]:
-    """``|q - c|`` (summed in the order of ``np.linalg.norm``, for R_close) and the far parameter
-    ``1 - eps / |q - c|`` of every segment (:func:`segment_far_parameter`), into the layout."""
-    tmp = w.scratch_3nk[0]
-    length = np.square(w.d_3nk[0], out=w.length_nk)
-    length += np.square(w.d_3nk[1], out=tmp)
-    length += np.square(w.d_3nk[2], out=tmp)
-    np.sqrt(length, out=length)
-    tfar = np.divide(surface_eps, length, out=w.tfar_nk)
-    np.subtract(1.0, tfar, out=tfar)
-    return length, tfar
-
-
-def _ray_arrays(w: _SegmentLayout) -> int:
-    """The float32 directions and far parameters of every segment (shared by the scene's and the
-    robot's rays) into the layout; returns how many segments are live.
-
-    Live (``w.live_nk``): in view and longer than ``surface_eps`` (the others are never blocked).
-    """
-    live = np.greater(w.tfar_nk, 0.0, out=w.live_nk)
-    live &= w.visible_nk
-    n_live = int(np.count_nonzero(live))
-    if n_live:
-        np.copyto(w.d32_3nk, w.d_3nk)
-        np.copyto(w.tfar32_nk, w.tfar_nk)
-    return n_live
-
-
-def _query_rays(
-    w: _SegmentLayout, origin32_3k: np.ndarray, live_nk: np.ndarray, n_live: int
-) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
-    """One Embree query's float32 rays ``(origins (S, 3), directions (S, 3), tfar (S,))``, after the
-    flat indices of their segments (None: all ``N K`` segments, in order).
-
-    While at least :data:`_GATHER_BELOW` of the segments are live, the rays are views of the layout's
-    buffers with the others dropped (``tfar = -1``: Embree skips them before any traversal, at about
-    12 ns a ray, against 50-60 ns a traced one); otherwise the live rays are gathered (about 4 ns a
-    ray). The origins come per camera, ``(3, K)``, and are broadcast or gathered.
-    """
-    if n_live >= _GATHER_BELOW * live_nk.size:
-        if n_live < live_nk.size:
-            np.copyto(w.tfar32_nk, -1.0, where=np.logical_not(live_nk, out=w.checks_5nk[0]))
-        np.copyto(w.origin32_3nk, origin32_3k[:, None])
-        return None, w.origin32_3nk.reshape(3, -1).T, w.d32_3nk.reshape(3, -1).T, w.tfar32_nk.reshape(-1)
-    s_idx = np.flatnonzero(live_nk)
-    k_idx = s_idx % live_nk.shape[1]
-    return (
-        s_idx,
-        origin32_3k.take(k_idx, axis=1).T,
-        w.d32_3nk.reshape(3, -1).take(s_idx, axis=1).T,
-        w.tfar32_nk.reshape(-1).take(s_idx),
+    robot_on = robot is not None
+    w.c_k3 = c_k3
+    point_code_tn, shift_t3, lo, hi, dop_lo, dop_hi = (
+        (
+            w.point_code_tn,
+            robot.shift_t3,
+            robot.unclipped_lo,
+            robot.unclipped_hi,
+            robot.dop_lo_td,
+            robot.dop_hi_td,
+        )
+        if robot_on
+        else _NO_ROBOT
     )
+    n_scene, n_robot, n_clipped = _segment_kernel(
+        q_tn3, c_k3, R_k33, P, image_bounds, surface_eps,
+        _ORIGIN if scene is None else scene.center, robot_on, shift_t3, lo, hi,
+        dop_lo, dop_hi, point_code_tn, w.visible_nk, w.length_mtn,
+        w.scene.origin_s3, w.scene.direction_s3, w.scene.tfar_s, w.scene.segment_s,
+        w.robot.origin_s3, w.robot.direction_s3, w.robot.tfar_s, w.robot.segment_s,
+        w.clipped_s, w.clipped_d_s3, w.clipped_tfar_s,
+    )  # fmt: skip
+    w.scene.n, w.robot.n, w.n_clipped = n_scene, n_robot, n_clipped
 
 
-def _clear_blocked(w: _SegmentLayout, rays: tuple, live_nk: np.ndarray, blocked: np.ndarray) -> None:
-    """Clear ``w.visible_nk`` where the query on :func:`_query_rays`' ``rays`` found a hit."""
-    s_idx = rays[0]
-    if s_idx is None:
-        blocked = blocked.reshape(live_nk.shape)
-        blocked &= live_nk  # embreex reports the dropped rays as occluded
-        np.greater(w.visible_nk, blocked, out=w.visible_nk)  # visible and not blocked
-    else:
-        w.visible_nk.reshape(-1)[s_idx[blocked]] = False
+def _clear_scene_blocked(w: _SegmentLayout, scene: MeshOcclusion) -> int:
+    """Clear ``w.visible_nk`` where the scene blocks the segment (Embree on ``w.scene``); returns how
+    many rays were traced."""
+    origin, direction, tfar, segment = w.scene.arrays()
+    if len(tfar):
+        blocked = occluded_query(scene.scene, origin, direction, tfar, scene.num_threads)
+        _clear_blocked_kernel(w.visible_nk.reshape(-1), blocked, segment)
+    return len(tfar)
 
 
-def _scene_rays(w: _SegmentLayout, scene: MeshOcclusion, c_3k: np.ndarray, n_live: int) -> tuple:
-    """The scene's rays of the live segments (:meth:`MeshOcclusion.rays_blocked`'s), see
-    :func:`_query_rays`. Origins per camera, then broadcast: a ufunc writing float64 results to
-    float32 runs ~10x slower than this cast."""
-    return _query_rays(w, (c_3k - scene.center[:, None]).astype(np.float32), w.live_nk, n_live)
-
-
-def _robot_rays(
-    w: _SegmentLayout, robot: StepwiseMeshOcclusion, c_3k: np.ndarray
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """The robot's unclipped rays (:meth:`StepwiseMeshOcclusion.rays_blocked_unclipped`): the
-    segments to trace into ``w.robot_live_nk``; returns the rays' origins per camera ``(3, K)``
-    float32, and the cameras outside the unclipped box ``(K,)`` (their segments take the clipped
-    rays, :func:`_clear_robot_blocked_clipped`) or None when there are none.
-
-    A live segment is traced unless both its ends lie beyond the same face plane of its step's DOP
-    (:meth:`StepwiseMeshOcclusion.segments_miss_dop`): then it misses every triangle of the step.
-    The points' codes are computed once per replan, so the test costs a few operations per camera
-    and two per segment, and it spares Embree about half of the rays that reach the robot's box.
-    """
-    camera_code_k = dop_codes(c_3k, w.dop_lo_dk, w.dop_hi_dk, out_2dn=w.camera_sides_2dk)
-    shared = np.bitwise_and(w.point_code_nk, camera_code_k, out=w.shared_code_nk)
-    culled = np.not_equal(shared, 0, out=w.robot_live_nk)
-    traced = np.greater(w.live_nk, culled, out=culled)  # live and not culled
-    far_k = None
-    lo, hi = robot.unclipped_lo, robot.unclipped_hi
-    if not (np.all(c_3k.min(axis=1) >= lo) and np.all(c_3k.max(axis=1) <= hi)):
-        far_k = ((c_3k < lo[:, None]) | (c_3k > hi[:, None])).any(axis=0)
-        traced &= ~far_k
-    return (c_3k + w.shift_3k).astype(np.float32), far_k
-
-
-def _clear_scene_blocked(w: _SegmentLayout, scene: MeshOcclusion, rays: tuple) -> None:
-    """Clear ``w.visible_nk`` where the scene blocks the segment (Embree on :func:`_scene_rays`)."""
-    _clear_blocked(w, rays, w.live_nk, occluded_query(scene.scene, *rays[1:], scene.num_threads))
-
-
-def _clear_robot_blocked(w: _SegmentLayout, robot: StepwiseMeshOcclusion, origin32_3k: np.ndarray) -> int:
-    """Clear ``w.visible_nk`` where the robot blocks a segment of :func:`_robot_rays` still visible
-    after the scene's query (Embree on their rays); returns how many were traced."""
-    live = np.logical_and(w.robot_live_nk, w.visible_nk, out=w.robot_live_nk)
-    n_live = int(np.count_nonzero(live))
-    if n_live:
-        rays = _query_rays(w, origin32_3k, live, n_live)
-        _clear_blocked(w, rays, live, occluded_query(robot.scene, *rays[1:], robot.num_threads))
-    return n_live
-
-
-def _clear_robot_blocked_clipped(
-    w: _SegmentLayout, robot: StepwiseMeshOcclusion, c_3k: np.ndarray, far_k: np.ndarray
-) -> int:
-    """Clear ``w.visible_nk`` where the robot blocks a visible segment of a camera in ``far_k``, by
-    :meth:`StepwiseMeshOcclusion.rays_blocked` (clipped rays); returns how many segments were tested."""
-    s_idx = np.flatnonzero(w.visible_nk & far_k)
-    k_idx = s_idx % len(far_k)
-    blocked = robot.rays_blocked(
-        c_3k[:, k_idx].T,
-        w.d_3nk.reshape(3, -1)[:, s_idx].T,
-        w.tfar_nk.reshape(-1)[s_idx],
-        k_idx % w.num_steps,
+def _clear_robot_blocked(w: _SegmentLayout, robot: StepwiseMeshOcclusion) -> int:
+    """Clear ``w.visible_nk`` where the robot blocks a segment still visible after the scene's query
+    (Embree on the unclipped rays ``w.robot``, :meth:`StepwiseMeshOcclusion.rays_blocked` on the
+    clipped ones); returns how many were tested."""
+    visible_s = w.visible_nk.reshape(-1)
+    rays = w.robot
+    rays.n = _keep_visible_kernel(
+        visible_s, rays.origin_s3, rays.direction_s3, rays.tfar_s, rays.segment_s, rays.n
     )
-    w.visible_nk.reshape(-1)[s_idx[blocked]] = False
-    return len(s_idx)
+    origin, direction, tfar, segment = rays.arrays()
+    if len(tfar):
+        _clear_blocked_kernel(
+            visible_s, occluded_query(robot.scene, origin, direction, tfar, robot.num_threads), segment
+        )
+    n_clipped = 0
+    if w.n_clipped:
+        s_idx = w.clipped_s[: w.n_clipped]
+        keep = visible_s[s_idx]
+        s_idx = s_idx[keep]
+        k_idx = s_idx % w.visible_nk.shape[1]
+        blocked = robot.rays_blocked(
+            w.c_k3[k_idx], w.clipped_d_s3[: w.n_clipped][keep], w.clipped_tfar_s[: w.n_clipped][keep],
+            k_idx % w.num_steps,
+        )  # fmt: skip
+        visible_s[s_idx[blocked]] = False
+        n_clipped = len(s_idx)
+    return len(tfar) + n_clipped
+
+
+def _count_per_pose(w: _SegmentLayout) -> np.ndarray:
+    """The number of visible segments of each of the ``B`` trajectories: ``(B,)``."""
+    _count_kernel(w.visible_nk, w.num_steps, w.counts_b)
+    return w.counts_b
 
 
 class VisibilityReward:
@@ -526,10 +610,9 @@ class VisibilityReward:
         self.gripper_pos_t3 = a[:, :3]
         self._dpos, self._dR = perturbation_rotations(T, self.config)
         # The perturbations with the nominal pose first (dR = I, dpos = 0): compose_rotations' right
-        # factors and the centre offsets component-major, (3, P, T).
-        self._dR_t3p3 = perturbation_factors(self._dR)
-        dpos_pt3 = np.concatenate([np.zeros((1, T, 3)), np.swapaxes(self._dpos, 0, 1)])
-        self._dpos_3pt = np.ascontiguousarray(dpos_pt3.transpose(2, 0, 1))
+        # factors and the centre offsets (P, T, 3).
+        self._dR_tp33 = perturbation_factors(self._dR)
+        self._dpos_pt3 = perturbation_offsets(self._dpos)
         self._image_bounds = _image_bounds(self.camera, self.config.margin_px)
         self._layouts: dict[int, _SegmentLayout] = {}
         self._prepared = True
@@ -545,11 +628,12 @@ class VisibilityReward:
                 "VisibilityReward: call prepare(...) once per replan before scoring candidates"
             )
 
-    def _layout(self, B: int) -> _SegmentLayout:
-        """The segment layout for ``B`` poses per step (built on first use, kept for the replan)."""
-        if B not in self._layouts:
-            self._layouts[B] = _SegmentLayout(self.query_points_tn3, B, self._robot)
-        return self._layouts[B]
+    def _layout(self, B: int, P: int) -> _SegmentLayout:
+        """The segment layout for ``B`` poses per step in groups of ``P`` (built on first use, kept
+        for the replan)."""
+        if (B, P) not in self._layouts:
+            self._layouts[B, P] = _SegmentLayout(self.query_points_tn3, B, P, self._robot)
+        return self._layouts[B, P]
 
     def visibility(self, T_marker_cam_bt44: np.ndarray) -> np.ndarray:
         """r^vis_{t,i} = s_{t,i} f_{t,i} for camera poses ``(*B, T, 4, 4)``: ``(*B, T, N)`` bool."""
@@ -558,51 +642,37 @@ class VisibilityReward:
         T, N = self.query_points_tn3.shape[:2]
         if T_all.shape[-3:] != (T, 4, 4):
             raise ValueError(f"VisibilityReward: camera poses must be (..., {T}, 4, 4), got {T_all.shape}")
-        T_k44 = T_all.reshape(-1, 4, 4)
-        c_3k = np.ascontiguousarray(T_k44[:, :3, 3].T)
-        w, pending = self._segment_pass(c_3k, np.ascontiguousarray(T_k44[:, :3, :3].transpose(1, 2, 0)))
-        self._run_queries(w, pending)
+        T_k44 = np.ascontiguousarray(T_all.reshape(-1, 4, 4))
+        w = self._segment_pass(
+            np.ascontiguousarray(T_k44[:, :3, 3]), np.ascontiguousarray(T_k44[:, :3, :3]), 1
+        )
+        self._run_queries(w)
         return w.visible_nk.reshape(N, -1, T).transpose(1, 2, 0).reshape(*T_all.shape[:-3], T, N)
 
-    def _segment_pass(self, c_3k: np.ndarray, R_33k: np.ndarray) -> tuple[_SegmentLayout, tuple]:
-        """Every per-segment array of the ``N x K`` segments of ``K = B * T`` camera poses
-        (``k = b * T + t``; centres ``(3, K)``, rotations ``(3, 3, K)``): field of view into
-        ``w.visible_nk``, lengths ``|q - c|`` into ``w.length_nk``, and the scene's and robot's rays.
+    def _segment_pass(self, c_k3: np.ndarray, R_k33: np.ndarray, P: int) -> _SegmentLayout:
+        """:func:`_segments_in_view` for the ``N x K`` segments of ``K = B * T`` camera poses
+        (``k = b * T + t``; centres ``(K, 3)``, rotations ``(K, 3, 3)``; trajectories in groups of
+        ``P``). Returns the layout (its buffers are overwritten by the next call) with the queries'
+        rays pending."""
+        w = self._layout(len(c_k3) // self.query_points_tn3.shape[0], P)
+        _segments_in_view(
+            w, self.query_points_tn3, c_k3, R_k33, P, self._image_bounds, self.config.surface_eps,
+            self._scene, self._robot,
+        )  # fmt: skip
+        return w
 
-        Returns the layout (its buffers are overwritten by the next call) and the pending queries for
-        :meth:`_run_queries`.
-        """
-        w = self._layout(c_3k.shape[1] // self.query_points_tn3.shape[0])
-        scene_rays = robot_rays = None
-        with np.errstate(divide="ignore", invalid="ignore"):
-            _segments_in_view(w, c_3k, R_33k, self._image_bounds)
-            _segment_lengths(w, self.config.surface_eps)
-            n_live = _ray_arrays(w)
-            if n_live and self._robot is not None:
-                robot_rays = _robot_rays(w, self._robot, c_3k)
-            if n_live and self._scene is not None:
-                scene_rays = _scene_rays(w, self._scene, c_3k, n_live)
-        return w, (n_live, c_3k, scene_rays, robot_rays)
-
-    def _run_queries(self, w: _SegmentLayout, pending: tuple) -> None:
+    def _run_queries(self, w: _SegmentLayout) -> None:
         """The Embree queries of :meth:`_segment_pass`: clear ``w.visible_nk`` where the scene, then
         the robot (for the segments still visible), blocks the segment. Records the number of rays
-        each query traced in ``self.queried_rays`` (the others are dropped unqueried)."""
-        n_live, c_3k, scene_rays, robot_rays = pending
-        n_robot = 0
-        if scene_rays is not None:
-            _clear_scene_blocked(w, self._scene, scene_rays)
-        if robot_rays is not None:
-            origin32_3k, far_k = robot_rays
-            n_robot = _clear_robot_blocked(w, self._robot, origin32_3k)
-            if far_k is not None:
-                n_robot += _clear_robot_blocked_clipped(w, self._robot, c_3k, far_k)
-        self.queried_rays = {"scene": 0 if scene_rays is None else n_live, "robot": n_robot}
+        each query traced in ``self.queried_rays`` (the other segments need no query)."""
+        n_scene = 0 if self._scene is None else _clear_scene_blocked(w, self._scene)
+        n_robot = 0 if self._robot is None else _clear_robot_blocked(w, self._robot)
+        self.queried_rays = {"scene": n_scene, "robot": n_robot}
 
     def __call__(self, camera_pose_mt9: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Total reward ``(M,)`` and its terms ``{"vis", "close", "margin", "safe"}`` (each ``(M,)``)."""
         self._check_prepared()
-        v = np.asarray(camera_pose_mt9, dtype=np.float64)
+        v = np.ascontiguousarray(camera_pose_mt9, dtype=np.float64)
         T, N = self.query_points_tn3.shape[:2]
         if v.ndim != 3 or v.shape[1:] != (T, 9):
             raise ValueError(f"VisibilityReward: camera_pose_mt9 must be (M, {T}, 9), got {v.shape}")
@@ -612,26 +682,23 @@ class VisibilityReward:
         M, P = len(v), 1 + cfg.n_perturb
         # The nominal poses and their J perturbations (as perturb_poses), k = (m * P + p) * T + t:
         # R_all = R dR, c_all = c + dpos, with dR = I and dpos = 0 at p = 0 (exact).
-        R_tmp33 = compose_rotations(_rotations_tm33(v), self._dR_t3p3)
-        R_33k = R_tmp33.transpose(2, 4, 1, 3, 0).reshape(3, 3, -1)
-        c_3k = (v[..., :3].transpose(2, 0, 1)[:, :, None] + self._dpos_3pt[:, None]).reshape(3, -1)
-        w, pending = self._segment_pass(c_3k, R_33k)
-        # The terms that do not depend on visibility, before the queries push numpy's code and data
-        # out of the cache. R_close from the nominal segments' lengths |q - c| (the numbers r_close
-        # computes), (M, T, N); its mean as np.mean computes it (the sum, then / T N).
-        d_mtn = np.ascontiguousarray(w.length_nk.reshape(N, M, P, T)[:, :, 0].transpose(1, 2, 0))
+        R_k33 = compose_rotations(_rotations_tm33(v), self._dR_tp33).reshape(-1, 3, 3)
+        c_k3 = perturbed_centres(v[..., :3], self._dpos_pt3).reshape(-1, 3)
+        w = self._segment_pass(c_k3, R_k33, P)
+        # R_close from the nominal segments' lengths |q - c| (the numbers r_close computes), (M, T, N);
+        # its mean as np.mean computes it (the sum, then / T N).
+        d_mtn = w.length_mtn
         if cfg.close_mode == "peak":
             d_mtn = np.abs(d_mtn - cfg.close_peak)
         close = np.add.reduce(np.exp(-d_mtn), axis=(-2, -1)) / (T * N)
         safe = r_safe(v[..., :3], self.gripper_pos_t3, cfg.sigma_safe)
-        weighted_close, weighted_safe = cfg.lambda_close * close, cfg.lambda_safe * safe
-        self._run_queries(w, pending)
+        self._run_queries(w)
         # R_vis of every pose: the count of visible segments over T N, exactly r_vis's mean of 0 / 1.
-        vis = _count_per_pose(w.visible_nk, T).reshape(M, P) / (T * N)  # (M, 1 + J)
+        vis = _count_per_pose(w).reshape(M, P) / (T * N)  # (M, 1 + J)
         margin = r_margin(vis[:, 1:], cfg.lambda_var) if cfg.n_perturb else np.zeros(M)
         # R_vis + lambda_c R_close + lambda_m R_marg + lambda_s R_safe, summed left to right.
-        total = vis[:, 0] + weighted_close
+        total = vis[:, 0] + cfg.lambda_close * close
         total += cfg.lambda_margin * margin
-        total += weighted_safe
+        total += cfg.lambda_safe * safe
         terms = {"vis": vis[:, 0], "close": close, "margin": margin, "safe": safe}
         return total, terms

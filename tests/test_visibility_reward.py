@@ -19,7 +19,9 @@ from lerobot_egoavflow.visibility_reward import (
     VisibilityReward,
     _addition_threshold,
     _rotations_tm33,
+    compose_rotations,
     perturb_camera_poses,
+    perturbed_centres,
     r_close,
     r_margin,
     r_safe,
@@ -113,7 +115,7 @@ def random_scene(rng, T=3, N=5):
 
     q = target + rng.normal(size=(T, N, 3)) * 0.08
     wall_normal = wall.face_normals[np.argmax(wall.face_normals @ -view)]
-    behind = wall.centroid - wall_normal * (thickness / 2 + rng.uniform(0.0, 0.03, size=T))
+    behind = wall.centroid - wall_normal * (thickness / 2 + rng.uniform(0.0, 0.03, size=(T, 1)))
     q[:, 0] = behind  # on the far side of the wall (some closer than EPS to its back face)
     tri = box.triangles[rng.integers(len(box.faces), size=T)]
     bary = rng.dirichlet(np.ones(3), size=T)
@@ -243,6 +245,14 @@ def test_fused_helpers_are_bit_identical_to_their_references():
     v = rng.normal(size=(7, 5, 9)) * rng.choice([1e-6, 1.0, 1e3], size=(7, 5, 1))
     v[0, 0, 6:9] = 0.0  # a zero second column
     np.testing.assert_array_equal(_rotations_tm33(v).transpose(1, 0, 2, 3), rot6d_to_matrix(v[..., 3:9]))
+    # R_m dR_p summed (a_0 b_0 + a_1 b_1) + a_2 b_2, and c_m + dpos_p, against numpy's elementwise ops.
+    R_tm33, dR_tp33 = rng.normal(size=(5, 7, 3, 3)), rng.normal(size=(5, 4, 3, 3))
+    A = R_tm33.transpose(1, 0, 2, 3)[:, None, :, :, :, None]  # (M, 1, T, 3, 3, 1): [m, ., t, i, l]
+    B = dR_tp33.transpose(1, 0, 2, 3)[None, :, :, None]  # (1, P, T, 1, 3, 3): [., p, t, ., l, j]
+    reference = (A[..., 0, :] * B[..., 0, :] + A[..., 1, :] * B[..., 1, :]) + A[..., 2, :] * B[..., 2, :]
+    np.testing.assert_array_equal(compose_rotations(R_tm33, dR_tp33), reference)
+    dpos_pt3 = rng.normal(size=(4, 5, 3))
+    np.testing.assert_array_equal(perturbed_centres(v[..., :3], dpos_pt3), v[:, None, :, :3] + dpos_pt3[None])
     # The in-view test's folded addition: a >= threshold exactly when a + addend >= bound, for the
     # floats next to the threshold, far from it, and the special values.
     for addend, bound in [
