@@ -501,6 +501,7 @@ def episode_record(task, method, seed, info, steps, replans, wall_s, fixed_view)
         "seed": seed,
         "fixed_view": fixed_view,
         "success": bool(info["is_success"]),
+        "success_in_image": bool(info["is_success_in_image"]),  # the paper's wording, occlusion ignored
         "task_achieved": bool(info["task_achieved"]),  # placed, whatever the visibility
         "failure": str(info["failure"]),
         "steps": len(steps),
@@ -673,6 +674,13 @@ def summarize_method(records: list[dict]) -> dict:
         "episodes": len(records),
         "successes": sum(r["success"] for r in records),
         "success_rate": (sum(r["success"] for r in records) / len(records)) if records else None,
+        # Placed with the object's points inside the image at every step, occlusion ignored (None for
+        # records written before this was logged).
+        "successes_in_image": (
+            sum(r["success_in_image"] for r in records)
+            if records and all("success_in_image" in r for r in records)
+            else None
+        ),
         "r_vis_mean": r_vis,
         "r_vis_se": r_vis_se,
         "min_visible_fraction_mean": mean_of([r["min_visible_fraction"] for r in records]),
@@ -732,6 +740,11 @@ def aggregate(tasks: dict[str, dict], methods: tuple[str, ...]) -> dict:
             "episodes": n,
             "successes": sum(p["successes"] for p in per),
             "success_rate": (sum(p["successes"] for p in per) / n) if n else None,
+            "successes_in_image": (
+                None
+                if any(p.get("successes_in_image") is None for p in per)
+                else sum(p["successes_in_image"] for p in per)
+            ),
             "failures": {c: sum(p["failures"][c] for p in per) for c in FAILURE_CATEGORIES},
             "r_vis_mean_of_tasks": float(np.mean([p["r_vis_mean"] for p in per])) if per else None,
         }
@@ -762,6 +775,21 @@ def markdown_tables(results: dict) -> str:
         lines.append(f"| {label} | " + " | ".join(cells) + " |\n")
     if "egoavflow" in methods and len(methods) > 1:
         ratios = [_fmt_ratio(results["tasks"][t]["ratio_to_second_best"]) for t in tasks]
+        lines.append("| ratio to second best | " + " | ".join(f"({r})" for r in ratios) + " |\n")
+    lines += [
+        "\n### Success with the object inside the image (the paper's wording, occlusion ignored)\n",
+        head,
+        rule,
+    ]
+    for m in [m for m in ("hvi", "fixed", "egoavflow") if m in methods]:
+        cells = []
+        for t in tasks:
+            s = results["tasks"][t]["methods"][m]
+            n = s.get("successes_in_image")
+            cells.append("n/a" if n is None else f"{n}/{s['episodes']}")
+        lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(cells) + " |\n")
+    if "egoavflow" in methods and len(methods) > 1:
+        ratios = [_fmt_ratio(results["tasks"][t].get("ratio_to_second_best_in_image")) for t in tasks]
         lines.append("| ratio to second best | " + " | ".join(f"({r})" for r in ratios) + " |\n")
     lines += [
         "\n### Object placed, visibility aside (and the share of steps with the object in view)\n",
@@ -1003,6 +1031,7 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
             records = stage_eval(runner, task_dir, m, config, fixed["view"])
             method_results[m] = summarize_method(records)
         successes = {m: r["successes"] for m, r in method_results.items()}
+        in_image = {m: r["successes_in_image"] for m, r in method_results.items()}
         tasks[task] = {
             "coverage": coverage_summary,
             "coverage_png": f"{task}/coverage.png",
@@ -1013,6 +1042,7 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
             "fit": fit,
             "methods": method_results,
             "ratio_to_second_best": success_ratio(successes),
+            "ratio_to_second_best_in_image": (None if None in in_image.values() else success_ratio(in_image)),
         }
     results = {
         "schema_version": SCHEMA_VERSION,

@@ -337,6 +337,7 @@ def _segment_kernel(
     visible_nk, length_mtn, scene_origin, scene_direction, scene_tfar, scene_segment,
     robot_origin, robot_direction, robot_tfar, robot_segment, clipped_s, clipped_d, clipped_tfar,
 ):  # fmt: skip
+    """The loop of :func:`_segments_in_view`: returns how many scene, robot and clipped rays it wrote."""
     T, N = q_tn3.shape[:2]
     K = c_k3.shape[0]
     fx, u_lo, u_hi, fy, v_lo, v_hi = bounds[0], bounds[1], bounds[2], bounds[3], bounds[4], bounds[5]
@@ -404,6 +405,7 @@ def _segment_kernel(
 
 @_kernel
 def _clear_blocked_kernel(visible_s, blocked_r, segment_r):
+    """Clear the visibility of the segments whose ray a query found blocked."""
     for r in range(blocked_r.shape[0]):
         if blocked_r[r]:
             visible_s[segment_r[r]] = False

@@ -114,10 +114,11 @@ def test_mean_and_standard_error():
     assert mean_and_se([0.3]) == (0.3, 0.0)
 
 
-def _record(seed, success, failure, r_vis, replans=(), visible=(0.5,)):
+def _record(seed, success, failure, r_vis, replans=(), visible=(0.5,), in_image=None):
     return {
         "seed": seed,
         "success": success,
+        "success_in_image": success if in_image is None else in_image,
         "task_achieved": success or failure == "out_of_view",
         "failure": failure,
         "r_vis_mean": r_vis,
@@ -141,11 +142,13 @@ def test_summarize_method_counts_and_averages():
     }
     records = [
         _record(0, True, "none", 0.9, [svdd_plan], visible=(0.75, 1.0)),
-        _record(1, False, "out_of_view", 0.5, [svdd_plan], visible=(1.0, 0.5, 0.7, 0.0)),
+        _record(1, False, "out_of_view", 0.5, [svdd_plan], visible=(1.0, 0.5, 0.7, 0.0), in_image=True),
         _record(2, False, "grasp_failure", 0.4),
     ]
     s = summarize_method(records)
-    assert (s["episodes"], s["successes"]) == (3, 1)
+    assert (s["episodes"], s["successes"], s["successes_in_image"]) == (3, 1, 2)
+    older = [{k: v for k, v in r.items() if k != "success_in_image"} for r in records]
+    assert summarize_method(older)["successes_in_image"] is None  # not logged: not counted as 0
     assert s["failures"] == {"grasp_failure": 1, "out_of_view": 1, "object_pose_failure": 0}
     assert s["r_vis_mean"] == pytest.approx(0.6)
     assert s["svdd"]["candidate_reward_spread"] == pytest.approx(0.4)
@@ -195,6 +198,7 @@ def test_quick_benchmark_writes_every_output(quick_run):
         for r in records:
             assert r["failure"] in (*FAILURE_CATEGORIES, "none")
             assert r["success"] == (r["failure"] == "none")
+            assert isinstance(r["success_in_image"], bool) and (r["success_in_image"] or not r["success"])
             assert isinstance(r["task_achieved"], bool) and (r["task_achieved"] or not r["success"])
             assert 1 <= r["steps"] <= results["config"]["episode_length"]
             assert len(r["visible_fraction"]) == r["steps"]
@@ -207,8 +211,11 @@ def test_quick_benchmark_writes_every_output(quick_run):
                 assert len(rp["final_candidate_rewards"]) == 10 and len(rp["candidate_reward_max"]) == 10
             if m == "fixed":
                 assert r["fixed_view"] == task["best_fixed_view"]["view"]
+        assert s["successes_in_image"] == sum(r["success_in_image"] for r in records)
     successes = {m: s["successes"] for m, s in task["methods"].items()}
     assert task["ratio_to_second_best"] == success_ratio(successes)
+    in_image = {m: s["successes_in_image"] for m, s in task["methods"].items()}
+    assert task["ratio_to_second_best_in_image"] == success_ratio(in_image)
 
     md = (out / "results.md").read_text()
     assert results["command"] in md
@@ -221,6 +228,7 @@ def test_quick_benchmark_writes_every_output(quick_run):
     fit = task["fit"]
     assert fit["samples"] >= 1 and fit["chunk_error_m"] >= 0 and fit["mean_position_baseline_m"] > 0
     assert "Object placed, visibility aside" in md
+    assert "Success with the object inside the image" in md
     assert len(task["start_pose"]["gripper_pose"]) == 10  # the demonstrations' typical start
     assert "pi_r on its own training demonstrations" in md and f"{fit['chunk_error_m']:.3f}" in md
 

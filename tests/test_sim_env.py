@@ -117,7 +117,12 @@ def test_flow_indicator_is_line_of_sight_and_in_image_checked_ray_by_ray(env):
             expected.append(bool(los and zi > 0 and 0 <= u < cam.width and 0 <= v < cam.height))
         np.testing.assert_array_equal(info["visible"], expected)
         np.testing.assert_array_equal(obs["flow"][:, 3] > 0.5, expected)
-        assert info["visible_fraction"] == pytest.approx(np.mean(expected[: env.task_spec.n_object_points]))
+        k = env.task_spec.n_object_points
+        assert info["visible_fraction"] == pytest.approx(np.mean(expected[:k]))
+        in_image = (
+            (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        )
+        assert info["in_image_fraction"] == pytest.approx(np.mean(in_image[:k]))
 
 
 def test_unseen_points_keep_their_last_seen_position(env):

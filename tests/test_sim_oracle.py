@@ -26,6 +26,7 @@ def test_oracle_with_its_planned_camera_succeeds(env):
     oracle = ScriptedOracle(env, "oracle")
     results = [run_episode(env, oracle, s) for s in SEEDS]
     assert all(r.success for r in results), [(r.seed, r.failure, r.min_visible_fraction) for r in results]
+    assert all(r.success_in_image for r in results)  # the weaker criterion holds wherever success does
     assert all(
         r.failure == "none" and r.min_visible_fraction >= env.params.min_visible_fraction for r in results
     )
@@ -52,6 +53,9 @@ def test_best_fixed_camera_loses_sight_where_the_oracle_camera_does_not():
     assert any(r.failure == "out_of_view" for r in results)
     # The same gripper plan is executed: the failure is visibility, not manipulation.
     assert all(r.failure in ("out_of_view", "none") for r in results)
+    # Seeds 1000 and 1002 lose the object behind the shelf with it inside the image (the paper's
+    # "drifts out of FoV" wording counts them as successes); 1001 also leaves the image.
+    assert [r.success_in_image for r in results] == [True, False, True]
 
 
 def test_failure_categories_follow_the_paper():

@@ -34,6 +34,8 @@ paper's coverage metric in section V-A counts as visible; with 4 object points, 
 ``info["failure"]`` names the paper's failure categories (section V-D) in their chronological order:
 ``grasp_failure`` (never lifted), ``out_of_view`` (lifted, but visibility dropped below the
 threshold at some step), ``object_pose_failure`` (seen throughout, not placed), or ``none``.
+``info["is_success_in_image"]`` is the paper's literal wording ("if the object drifts out of FoV"):
+the same, with the threshold on the object's points inside the image, occlusion ignored.
 """
 
 from __future__ import annotations
@@ -234,6 +236,7 @@ class EgoAVFlowEnv(gym.Env):
         self._gripper_closed = 0.0
         self._held_points = np.zeros((self.task_spec.n_points, 3))
         self._visible_ok = True
+        self._in_image_ok = True
         self._ever_grasped = False
         self._ever_lifted = False
         self._achieved = False
@@ -241,6 +244,7 @@ class EgoAVFlowEnv(gym.Env):
         self._min_visible = 1.0
         self._T_obj_start = np.eye(4)
         self._last_visible = np.zeros(self.task_spec.n_points, dtype=bool)
+        self._last_in_image = np.zeros(self.task_spec.n_points, dtype=bool)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -309,6 +313,7 @@ class EgoAVFlowEnv(gym.Env):
         frac = float(np.mean(visible[:k]))
         self._min_visible = min(self._min_visible, frac)
         self._visible_ok &= frac >= p.min_visible_fraction
+        self._in_image_ok &= float(np.mean(self._last_in_image[:k])) >= p.min_visible_fraction
         self._r_vis_sum += float(np.mean(visible))
         T_obj = sc.object_pose(self._obj)
         if sc.grasped(self._obj) and self.task_spec.object_lifted(T_obj, self._T_obj_start):
@@ -411,6 +416,7 @@ class EgoAVFlowEnv(gym.Env):
         T_world_tool = sc.body_pose(self.wx.tool_body)
         points = self.task_spec.points_world(sc.object_pose(self._obj))
         visible = self.visibility(points, T_world_cam)
+        self._last_in_image = points_in_view(points, T_world_cam, self.camera, self._margin_px)
         held = hold_last_valid(
             np.stack([self._held_points, points]), np.stack([np.ones_like(visible), visible])
         )[1]
@@ -457,6 +463,11 @@ class EgoAVFlowEnv(gym.Env):
             "r_vis_mean": self._r_vis_sum / steps if self._step_count else float(np.mean(obs_visible)),
             "min_visible_fraction": self._min_visible,
             "visible_throughout": bool(self._visible_ok),
+            # The paper's wording of a success ("if the object drifts out of FoV, we treat this trial as
+            # a failure"): the same threshold on the object's points inside the image, occlusion ignored.
+            "in_image_fraction": float(np.mean(self._last_in_image[:k])),
+            "in_image_throughout": bool(self._in_image_ok),
+            "is_success_in_image": bool(self._achieved and self._in_image_ok),
             "grasped": bool(self.scene.grasped(self._obj)),
             "failure": failure,
             "gripper_unreachable": False,

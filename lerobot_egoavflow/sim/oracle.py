@@ -370,6 +370,7 @@ class EpisodeResult:
     steps: int
     r_vis_mean: float
     min_visible_fraction: float
+    success_in_image: bool = False  # info["is_success_in_image"]: the object in the image, occlusion ignored
 
 
 def run_episode(env: EgoAVFlowEnv, oracle: ScriptedOracle, seed: int) -> EpisodeResult:
@@ -390,6 +391,7 @@ def run_episode(env: EgoAVFlowEnv, oracle: ScriptedOracle, seed: int) -> Episode
         steps=steps,
         r_vis_mean=float(info["r_vis_mean"]),
         min_visible_fraction=float(info["min_visible_fraction"]),
+        success_in_image=bool(info["is_success_in_image"]),
     )
 
 
