@@ -85,8 +85,10 @@ def bench_demos(episodes: int) -> None:
 
 def bench_oracle(seeds: int, calibration: int, tasks: tuple[str, ...] = TASK_NAMES) -> None:
     print(f"== scripted oracle, seeds 0..{seeds - 1}; best fixed camera chosen on {calibration} other seeds")
-    header = ("task", "oracle", "fixed cam", "fixed: out of view", "R_vis oracle/fixed")
-    print(f"  {header[0]:13s} {header[1]:>8s} {header[2]:>10s} {header[3]:>19s} {header[4]:>19s}")
+    header = ("task", "oracle", "fixed cam", "fixed: out of view", "R_vis oracle/fixed", "fixed, in image")
+    widths = (13, 8, 10, 19, 19, 16)
+    cells = (f"{h:{'' if i == 0 else '>'}{w}s}" for i, (h, w) in enumerate(zip(header, widths, strict=True)))
+    print("  " + " ".join(cells))
     for task in tasks:
         env = EgoAVFlowEnv(task, pixels=False)
         oracle = [run_episode(env, ScriptedOracle(env, "oracle"), s) for s in range(seeds)]
@@ -97,7 +99,11 @@ def bench_oracle(seeds: int, calibration: int, tasks: tuple[str, ...] = TASK_NAM
         oov = np.mean([r.failure == "out_of_view" for r in fixed])
         rv_o = np.mean([r.r_vis_mean for r in oracle])
         rv_f = np.mean([r.r_vis_mean for r in fixed])
-        print(f"  {task:13s} {ok_o:8.0%} {ok_f:10.0%} {oov:19.0%} {rv_o:12.2f} / {rv_f:.2f}")
+        # Success by the paper's wording (the object inside the image, occlusion ignored).
+        in_image_f = np.mean([r.success_in_image for r in fixed])
+        print(
+            f"  {task:13s} {ok_o:8.0%} {ok_f:10.0%} {oov:19.0%} {rv_o:12.2f} / {rv_f:.2f} {in_image_f:16.0%}"
+        )
         failures = [(r.seed, r.failure) for r in oracle if not r.success]
         if failures:
             print(f"    oracle failures: {failures}")
