@@ -64,6 +64,9 @@ class BenchmarkConfig:
     hidden_dim: int | None = None  # override of the preset's transformer width
     num_heads: int | None = None  # override of the preset's attention heads
     relative_actions: bool = False  # pi_r / pi_v predict offsets from the current pose (paper: absolute)
+    view_prediction_type: str | None = (
+        None  # pi_v's network output ("epsilon" / "sample"); None: the policy's
+    )
     train_steps: int = 30_000  # lerobot-train steps
     batch_size: int = 128  # lerobot-train batch size (public code: 128)
     num_workers: int = 4  # lerobot-train data loader workers
@@ -292,6 +295,8 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
             cmd.append(f"--policy.num_heads={config.num_heads}")
         if config.relative_actions:
             cmd.append("--policy.relative_actions=true")
+        if config.view_prediction_type is not None:
+            cmd.append(f"--policy.view_prediction_type={config.view_prediction_type}")
         run_logged(cmd, log, append=True)
     if _last_step(train_dir) < steps:
         raise RuntimeError(f"{log}: lerobot-train stopped at step {_last_step(train_dir)} of {steps}")
@@ -1092,6 +1097,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="train pi_r / pi_v on offsets from the current pose (the paper: absolute poses)",
     )
+    p.add_argument(
+        "--view-prediction-type",
+        choices=["epsilon", "sample"],
+        help="pi_v's network output (default: the policy's prediction_type, x0 = 'sample'); epsilon "
+        "spreads SVDD's candidates further (docs/results.md)",
+    )
     p.add_argument("--steps", type=int, help=f"training steps (default {d.train_steps})")
     p.add_argument("--batch-size", type=int, help=f"training batch size (default {d.batch_size})")
     p.add_argument("--num-workers", type=int, help=f"data loader workers (default {d.num_workers})")
@@ -1125,6 +1136,7 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         "hidden_dim": args.hidden_dim,
         "num_heads": args.num_heads,
         "relative_actions": args.relative_actions,
+        "view_prediction_type": args.view_prediction_type,
         "train_steps": args.steps,
         "batch_size": args.batch_size,
         "num_workers": args.num_workers,

@@ -111,7 +111,13 @@ def test_every_config_field_has_a_comment():
 
 @pytest.mark.parametrize(
     "overrides",
-    [{"view_sampling": "greedy"}, {"hidden_dim": 30, "num_heads": 4}, {"num_layers": 3}, {"preset": "tiny"}],
+    [
+        {"view_sampling": "greedy"},
+        {"hidden_dim": 30, "num_heads": 4},
+        {"num_layers": 3},
+        {"preset": "tiny"},
+        {"view_prediction_type": "v_prediction"},
+    ],
 )
 def test_bad_config_values_are_rejected(overrides):
     with pytest.raises(ValueError):
@@ -162,6 +168,26 @@ def test_missing_features_give_one_error_naming_them(tmp_path):
     assert "'observation.flow' is missing" in message
     assert "'observation.camera_pose' is missing" in message
     assert "'observation.state' has shape (7,), expected (10,)" in message
+
+
+def test_view_policy_alone_can_predict_epsilon():
+    """``view_prediction_type`` sets pi_v's network output (training target and samplers) only."""
+    policy = EgoAVFlowPolicy(features_config(view_prediction_type="epsilon"))
+    kinds = {
+        name: (
+            m.prediction_type,
+            m.train_scheduler.config.prediction_type,
+            m.sample_scheduler.config.prediction_type,
+        )
+        for name, m in policy.models.items()
+    }
+    assert kinds == {"robot": ("sample",) * 3, "flow": ("sample",) * 3, "view": ("epsilon",) * 3}
+    view = policy.models["view"]
+    view.net.forward = lambda noisy, t, conditions: torch.zeros_like(noisy)  # loss = mean(target^2)
+    x0 = torch.full((64, view.config.horizon, view.sample_dim), 5.0)
+    conditions = {k: torch.zeros(64, *shape) for k, shape in view.net.condition_shapes.items()}
+    torch.manual_seed(0)
+    assert view.loss(x0, conditions).mean().item() == pytest.approx(1.0, abs=0.1)  # the noise, not x0 (25)
 
 
 def test_training_batch_without_history_is_rejected():

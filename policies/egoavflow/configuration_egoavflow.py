@@ -73,6 +73,7 @@ class EgoAVFlowConfig(PreTrainedConfig):
     beta_start: float = 1e-4  # first beta (linear schedules only)
     beta_end: float = 0.02  # last beta (linear schedules only)
     prediction_type: str = "sample"  # network output: "sample" (x0, as RDT) or "epsilon" (the public code)
+    view_prediction_type: str | None = None  # pi_v's network output; None: prediction_type
     clip_sample: bool = False  # clip x0 while sampling (off: mean-std data is not bounded to [-1, 1])
     clip_sample_range: float = 1.0  # clipping range when clip_sample is on
     num_inference_steps: int = 10  # K, DDIM steps per sample
@@ -156,6 +157,10 @@ class EgoAVFlowConfig(PreTrainedConfig):
             errors.append(f"n_action_steps must be in [1, horizon={self.horizon}], got {self.n_action_steps}")
         if self.prediction_type not in ("epsilon", "sample"):
             errors.append(f"prediction_type must be 'epsilon' or 'sample', got {self.prediction_type!r}")
+        if self.view_prediction_type not in (None, "epsilon", "sample"):
+            errors.append(
+                f"view_prediction_type must be None, 'epsilon' or 'sample', got {self.view_prediction_type!r}"
+            )
         if self.view_sampling not in ("svdd", "prior"):
             errors.append(f"view_sampling must be 'svdd' or 'prior', got {self.view_sampling!r}")
         if self.reward_close_mode not in ("paper", "peak"):

@@ -177,11 +177,17 @@ class ConditionalDiffusion(nn.Module):
     """
 
     def __init__(
-        self, config: EgoAVFlowConfig, sample_dim: int, condition_shapes: dict[str, tuple[int, int]]
+        self,
+        config: EgoAVFlowConfig,
+        sample_dim: int,
+        condition_shapes: dict[str, tuple[int, int]],
+        prediction_type: str | None = None,
     ):
         super().__init__()
         self.config = config
         self.sample_dim = sample_dim
+        # The network's output, "sample" (x0) or "epsilon"; None: the config's prediction_type.
+        self.prediction_type = prediction_type or config.prediction_type
         self.net = DiffusionTransformer(
             sample_dim,
             config.horizon,
@@ -199,7 +205,7 @@ class ConditionalDiffusion(nn.Module):
             "beta_schedule": config.beta_schedule,
             "clip_sample": config.clip_sample,
             "clip_sample_range": config.clip_sample_range,
-            "prediction_type": config.prediction_type,
+            "prediction_type": self.prediction_type,
         }
         self.train_scheduler = DDPMScheduler(**scheduler_kwargs)
         self.sample_scheduler = DDIMScheduler(**scheduler_kwargs)
@@ -209,7 +215,7 @@ class ConditionalDiffusion(nn.Module):
         noise = torch.randn_like(x0)
         t = torch.randint(0, self.config.num_train_timesteps, (x0.shape[0],), device=x0.device)
         noisy = self.train_scheduler.add_noise(x0, noise, t)
-        target = noise if self.config.prediction_type == "epsilon" else x0
+        target = noise if self.prediction_type == "epsilon" else x0
         err = F.mse_loss(self.net(noisy, t, conditions), target, reduction="none").mean(dim=-1)  # (B, T)
         if valid is None:
             return err.mean(dim=-1)

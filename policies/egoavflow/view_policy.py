@@ -34,6 +34,7 @@ class ViewPolicy(ConditionalDiffusion):
             config,
             CAMERA_POSE_DIM,
             {"flow": (h, 4 * n_points), "view": (h, CAMERA_POSE_DIM), "action": (T, GRIPPER_POSE_DIM)},
+            prediction_type=config.view_prediction_type,
         )
 
     @staticmethod
