@@ -64,9 +64,7 @@ class BenchmarkConfig:
     hidden_dim: int | None = None  # override of the preset's transformer width
     num_heads: int | None = None  # override of the preset's attention heads
     relative_actions: bool = False  # pi_r / pi_v predict offsets from the current pose (paper: absolute)
-    view_prediction_type: str | None = (
-        None  # pi_v's network output ("epsilon" / "sample"); None: the policy's
-    )
+    view_prediction_type: str | None = None  # pi_v's output, "epsilon" / "sample"; None: the policy's
     train_steps: int = 30_000  # lerobot-train steps
     batch_size: int = 128  # lerobot-train batch size (public code: 128)
     num_workers: int = 4  # lerobot-train data loader workers

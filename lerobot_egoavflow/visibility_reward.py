@@ -324,7 +324,7 @@ class _SegmentLayout:
         self.clipped_tfar_s = np.empty(len(self.clipped_s))
         self.n_clipped = 0
         self.counts_b = np.empty(B, np.intp)
-        self.c_k3 = np.empty((K, 3))  # the last pass's camera centres
+        self.c_k3: np.ndarray | None = None  # the last pass's camera centres (K, 3)
         if robot is not None:  # each point's DOP code against its step's DOP (see _segments_in_view)
             steps = np.repeat(np.arange(T), N)
             self.point_code_tn = robot.dop_codes(q_tn3.reshape(-1, 3), steps).reshape(T, N).astype(np.int64)

@@ -398,6 +398,12 @@ class EgoAVFlowEnv(gym.Env):
         self, points_world: np.ndarray, T_world_cam: np.ndarray, data: mujoco.MjData | None = None
     ):
         """Per point: unobstructed line of sight (true geometry) AND inside the image, ``(N,)`` bool."""
+        return self._sight(points_world, T_world_cam, data)[1]
+
+    def _sight(
+        self, points_world: np.ndarray, T_world_cam: np.ndarray, data: mujoco.MjData | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per point ``(N,)`` bool: inside the image, and visible (inside the image AND line of sight)."""
         d = self.scene.data if data is None else data
         in_view = points_in_view(points_world, T_world_cam, self.camera, self._margin_px)
         los = segment_visible(
@@ -408,15 +414,14 @@ class EgoAVFlowEnv(gym.Env):
             body_exclude=self.z1.camera_housing_body,
             surface_eps=self.params.los_surface_eps,
         )
-        return in_view & los
+        return in_view, in_view & los
 
     def _observation(self) -> dict:
         sc = self.scene
         T_world_cam = self.T_world_cam()
         T_world_tool = sc.body_pose(self.wx.tool_body)
         points = self.task_spec.points_world(sc.object_pose(self._obj))
-        visible = self.visibility(points, T_world_cam)
-        self._last_in_image = points_in_view(points, T_world_cam, self.camera, self._margin_px)
+        self._last_in_image, visible = self._sight(points, T_world_cam)
         held = hold_last_valid(
             np.stack([self._held_points, points]), np.stack([np.ones_like(visible), visible])
         )[1]
