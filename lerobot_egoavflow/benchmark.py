@@ -451,6 +451,8 @@ class PolicyRunner:
             env.task, method, seed, info, steps, replans, time.perf_counter() - t0, fixed_view
         )
         record["in_view_threshold"] = float(env.params.min_visible_fraction)
+        # Another thread count changes torch's summation order and so the sampled plans in detail.
+        record["torch_threads"] = torch.get_num_threads()
         return record
 
 
@@ -703,6 +705,8 @@ def summarize_method(records: list[dict]) -> dict:
         "realised_r_vis_per_replan": mean_of([rp["realised_r_vis"] for rp in replans]),
         "flow_error_m": mean_of([rp["flow_error_m"] for rp in replans]),
         "seeds": [r["seed"] for r in records],
+        # The evaluation's torch thread counts (records written before they were logged: none).
+        "torch_threads": sorted({r["torch_threads"] for r in records if "torch_threads" in r}),
         "wall_s": float(sum(r["wall_s"] for r in records)),
     }
     if svdd:
@@ -976,6 +980,17 @@ def plot_failures(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _threads_line(results: dict) -> str:
+    """Which torch thread counts the evaluation ran with (they decide the sampled plans in detail)."""
+    summaries = [s for task in results["tasks"].values() for s in task["methods"].values()]
+    counts = sorted({n for s in summaries for n in s.get("torch_threads", [])})
+    if not counts:
+        return "Evaluation torch threads: not logged (records written before they were).\n\n"
+    unlogged = sum(not s.get("torch_threads") for s in summaries)
+    note = f" ({unlogged} task-method evaluations written before it was logged)" if unlogged else ""
+    return f"Evaluation torch threads: {', '.join(map(str, counts))}{note}.\n\n"
+
+
 def write_outputs(out: Path, results: dict) -> None:
     """``results.json``, ``results.md``, ``r_vis.png`` and ``failures.png``."""
     plot_r_vis(results, out / "r_vis.png")
@@ -989,6 +1004,7 @@ def write_outputs(out: Path, results: dict) -> None:
         f"preset, {cfg['train_steps']} training steps on {cfg['n_demos']} simulated human demonstrations "
         f"per task; this invocation took {results['wall_s'] / 60:.1f} min (a resumed or aggregating "
         "run counts only its own part; the stages' times are in the last table).\n\n",
+        _threads_line(results),
         markdown_tables(results),
         timing_table(results),
         "\n![R_vis](r_vis.png)\n\n![failures](failures.png)\n\n",

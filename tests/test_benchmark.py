@@ -128,6 +128,7 @@ def _record(seed, success, failure, r_vis, replans=(), visible=(0.5,), in_image=
         "camera_unreachable_share": 0.0,
         "wall_s": 2.0,
         "replans": list(replans),
+        "torch_threads": 1,
     }
 
 
@@ -155,9 +156,24 @@ def test_summarize_method_counts_and_averages():
     assert s["svdd"]["predicted_r_vis"] == pytest.approx(1.0)
     assert s["replans"] == 2 and s["realised_r_vis_per_replan"] == pytest.approx(0.8)
     assert s["wall_s"] == pytest.approx(6.0)
+    assert s["torch_threads"] == [1]
+    assert summarize_method([*records, {**records[0], "torch_threads": 2}])["torch_threads"] == [1, 2]
+    older = [{k: v for k, v in r.items() if k != "torch_threads"} for r in records]
+    assert summarize_method(older)["torch_threads"] == []
     assert s["task_achieved"] == 2
     # steps with at least 70 % of the object in view (inclusive): 2/2, 2/4, 0/1
     assert s["steps_in_view_share"] == pytest.approx((1.0 + 0.5 + 0.0) / 3)
+
+
+def test_threads_line_says_which_evaluations_did_not_log_their_threads():
+    def results(*counts):
+        methods = {f"m{i}": {"torch_threads": c} for i, c in enumerate(counts)}
+        return {"tasks": {"spray": {"methods": methods}}}
+
+    line = benchmark._threads_line
+    assert line(results([1], [1, 2])) == "Evaluation torch threads: 1, 2.\n\n"
+    assert "1 (1 task-method evaluations written before" in line(results([1], []))
+    assert "not logged" in line(results([], []))
 
 
 # ---------------------------------------------------------------------------------------------- --quick
@@ -204,6 +220,7 @@ def test_quick_benchmark_writes_every_output(quick_run):
             assert len(r["visible_fraction"]) == r["steps"]
             assert r["min_visible_fraction"] == pytest.approx(min(r["visible_fraction"]), abs=1e-3)
             assert r["replans"] and r["replans"][0]["t"] == 0
+            assert r["torch_threads"] == benchmark.evaluation_threads(None)  # what --quick ran with
             assert sum(rp["executed_steps"] for rp in r["replans"]) == r["steps"]
             if m == "egoavflow":
                 rp = r["replans"][0]
@@ -228,6 +245,7 @@ def test_quick_benchmark_writes_every_output(quick_run):
     fit = task["fit"]
     assert fit["samples"] >= 1 and fit["chunk_error_m"] >= 0 and fit["mean_position_baseline_m"] > 0
     assert "Object placed, visibility aside" in md
+    assert f"Evaluation torch threads: {benchmark.evaluation_threads(None)}." in md
     assert "Success with the object inside the image" in md
     assert len(task["start_pose"]["gripper_pose"]) == 10  # the demonstrations' typical start
     assert "pi_r on its own training demonstrations" in md and f"{fit['chunk_error_m']:.3f}" in md
