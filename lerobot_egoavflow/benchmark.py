@@ -568,19 +568,24 @@ def training_fit(runner: PolicyRunner, dataset_root: Path, repo_id: str, max_sam
     mean position error over the chunk and at its first step, and at the first closing step of chunks
     that start open (the grasp moment, against the env's 2 cm grasp tolerance). Baselines: the
     dataset's mean position (an unconditioned model) and holding the current pose.
+
+    f's predicted future flow (conditioned on pi_r's plan, as at test time) is scored the same way:
+    mean distance to the recorded future query points the tracker saw, against holding the current
+    points still.
     """
     import torch
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_egoavflow.features import ACTION, STATE
+    from lerobot_egoavflow.features import ACTION, FLOW, FLOW_INDICATOR, STATE
 
     policy, cfg = runner.policy, runner.policy.config
     meta = LeRobotDataset(repo_id, root=dataset_root).meta
     dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
     indices = np.unique(np.linspace(0, len(dataset) - 1, min(max_samples, len(dataset))).astype(int))
     view_sampling, cfg.view_sampling = cfg.view_sampling, "prior"
-    chunk, first, grasp, mean_base, hold_base = [], [], [], [], []
+    chunk, first, grasp, mean_base, hold_base, flow_err, flow_hold = [], [], [], [], [], [], []
+    h = cfg.n_obs_steps
     mean_position = np.asarray(meta.stats[ACTION]["mean"], dtype=np.float64)[:3]
     try:
         for i in indices:
@@ -596,11 +601,25 @@ def training_fit(runner: PolicyRunner, dataset_root: Path, repo_id: str, max_sam
             chunk.append(err_t.mean())
             first.append(err_t[0])
             mean_base.append(np.linalg.norm(truth[:, :3] - mean_position, axis=1).mean())
-            current = item[STATE][cfg.n_obs_steps - 1, :3].double().numpy()  # window: t-h+1 .. t+T
+            current = item[STATE][h - 1, :3].double().numpy()  # window: t-h+1 .. t+T
             hold_base.append(np.linalg.norm(truth[:, :3] - current, axis=1).mean())
             closing = np.flatnonzero(truth[:, 9] > 0.5)
             if truth[0, 9] < 0.5 and len(closing):
                 grasp.append(err_t[closing[0]])
+            future = getattr(policy.last_plan, "future_flow", None)
+            if future is not None:
+                flow_tn4 = item[FLOW].double().numpy()
+                n_future = min(future.shape[1], len(flow_tn4) - h)
+                truth_tn4 = flow_tn4[h : h + n_future]
+                seen_tn = truth_tn4[..., FLOW_INDICATOR] > 0.5
+                if f"{FLOW}_is_pad" in item:
+                    seen_tn &= ~item[f"{FLOW}_is_pad"][h : h + n_future].numpy()[:, None]
+                if seen_tn.any():
+                    truth_tn3 = truth_tn4[..., :3]
+                    predicted_tn3 = future[0, :n_future, :, :3].double().cpu().numpy()
+                    flow_err.append(np.linalg.norm(predicted_tn3 - truth_tn3, axis=-1)[seen_tn].mean())
+                    held_tn3 = np.broadcast_to(flow_tn4[h - 1, :, :3], truth_tn3.shape)  # points held still
+                    flow_hold.append(np.linalg.norm(held_tn3 - truth_tn3, axis=-1)[seen_tn].mean())
     finally:
         cfg.view_sampling = view_sampling
         policy.reset()
@@ -613,6 +632,8 @@ def training_fit(runner: PolicyRunner, dataset_root: Path, repo_id: str, max_sam
         "grasp_within_2cm": float(np.mean(np.asarray(grasp) < 0.02)) if grasp else None,
         "mean_position_baseline_m": float(np.mean(mean_base)),
         "hold_pose_baseline_m": float(np.mean(hold_base)),
+        "flow_error_m": float(np.mean(flow_err)) if flow_err else None,
+        "flow_hold_baseline_m": float(np.mean(flow_hold)) if flow_hold else None,
     }
 
 
@@ -864,10 +885,10 @@ def markdown_tables(results: dict) -> str:
                 f"{_f(e['camera_unreachable_share'])} / {_f(h.get('camera_unreachable_share'))} |\n"
             )
     lines += [
-        "\n### pi_r on its own training demonstrations (metres; the env grasps within 2 cm)\n",
+        "\n### pi_r and f on their own training demonstrations (metres; the env grasps within 2 cm)\n",
         "| Task | samples | chunk error | first step | grasp moment (median) | grasps within 2 cm | "
-        "baseline: mean position | baseline: hold the pose |\n",
-        "|---|---|---|---|---|---|---|---|\n",
+        "baseline: mean position | baseline: hold the pose | f's future flow | baseline: points held |\n",
+        "|---|---|---|---|---|---|---|---|---|---|\n",
     ]
     for t in tasks:
         f = results["tasks"][t].get("fit")
@@ -876,7 +897,8 @@ def markdown_tables(results: dict) -> str:
                 f"| {TASK_LABELS[t]} | {f['samples']} | {_f(f['chunk_error_m'])} | "
                 f"{_f(f['first_step_error_m'])} | "
                 f"{_f(f['grasp_error_median_m'])} | {_f(f['grasp_within_2cm'])} | "
-                f"{_f(f['mean_position_baseline_m'])} | {_f(f['hold_pose_baseline_m'])} |\n"
+                f"{_f(f['mean_position_baseline_m'])} | {_f(f['hold_pose_baseline_m'])} | "
+                f"{_f(f.get('flow_error_m'))} | {_f(f.get('flow_hold_baseline_m'))} |\n"
             )
     return "".join(lines)
 

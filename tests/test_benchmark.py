@@ -29,7 +29,7 @@ from lerobot_egoavflow.coverage import (
     views_by_coverage,
     visible_share,
 )
-from lerobot_egoavflow.features import ACTION, STATE
+from lerobot_egoavflow.features import ACTION, FLOW, STATE
 
 TASK = "spray"
 
@@ -248,12 +248,14 @@ def test_quick_benchmark_writes_every_output(quick_run):
     assert f"Evaluation torch threads: {benchmark.evaluation_threads(None)}." in md
     assert "Success with the object inside the image" in md
     assert len(task["start_pose"]["gripper_pose"]) == 10  # the demonstrations' typical start
-    assert "pi_r on its own training demonstrations" in md and f"{fit['chunk_error_m']:.3f}" in md
+    assert "pi_r and f on their own training demonstrations" in md and f"{fit['chunk_error_m']:.3f}" in md
+    assert f"{fit['flow_error_m']:.3f} | {fit['flow_hold_baseline_m']:.3f} |" in md
 
 
 class _ReplayPolicy:
-    """A stand-in for the trained policy: its plan is the demonstrated chunk itself, or the current
-    pose held, so :func:`benchmark.training_fit` has known answers."""
+    """A stand-in for the trained policy: its plan (pi_r's chunk and f's future flow) is the
+    demonstration itself, or the current pose and query points held, so
+    :func:`benchmark.training_fit` has known answers."""
 
     def __init__(self, hold: bool):
         self.hold = hold
@@ -264,10 +266,12 @@ class _ReplayPolicy:
         pass
 
     def predict_action_chunk(self, batch, generator):
-        action = batch[ACTION][0]
+        h = self.config.n_obs_steps
+        action, future_flow = batch[ACTION][0], batch[FLOW][0, h:]
         if self.hold:
-            action = batch[STATE][0, self.config.n_obs_steps - 1].expand(len(action), -1)
-        self.last_plan = SimpleNamespace(actions=action[None])
+            action = batch[STATE][0, h - 1].expand(len(action), -1)
+            future_flow = batch[FLOW][0, h - 1].expand(len(future_flow), -1, -1)
+        self.last_plan = SimpleNamespace(actions=action[None], future_flow=future_flow[None])
 
 
 @pytest.mark.parametrize("hold", [False, True])
@@ -285,9 +289,12 @@ def test_training_fit_has_known_answers(quick_run, hold):
     if hold:
         assert fit["chunk_error_m"] == pytest.approx(fit["hold_pose_baseline_m"], rel=1e-9)
         assert fit["chunk_error_m"] > 0
+        assert fit["flow_error_m"] == pytest.approx(fit["flow_hold_baseline_m"], rel=1e-9)
+        assert fit["flow_error_m"] > 0
     else:
         assert fit["chunk_error_m"] == 0 and fit["first_step_error_m"] == 0
         assert fit["grasp_within_2cm"] in (None, 1.0)
+        assert fit["flow_error_m"] == 0 and fit["flow_hold_baseline_m"] > 0
     assert fit["mean_position_baseline_m"] > 0 and fit["samples"] >= 1
 
 
