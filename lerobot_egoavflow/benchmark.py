@@ -64,7 +64,7 @@ class BenchmarkConfig:
     hidden_dim: int | None = None  # override of the preset's transformer width
     num_heads: int | None = None  # override of the preset's attention heads
     relative_actions: bool = False  # pi_r / pi_v predict offsets from the current pose (paper: absolute)
-    view_prediction_type: str | None = None  # pi_v's output, "epsilon" / "sample"; None: the policy's
+    view_prediction_type: str = "epsilon"  # pi_v's network output: "epsilon" (the policy's) or "sample" (x0)
     train_steps: int = 30_000  # lerobot-train steps
     batch_size: int = 128  # lerobot-train batch size (public code: 128)
     num_workers: int = 4  # lerobot-train data loader workers
@@ -91,6 +91,10 @@ class BenchmarkConfig:
             raise ValueError(f"--methods: unknown method(s) {bad}; choose from {list(METHODS)}")
         if self.preset not in ("default", "small"):
             raise ValueError(f"--preset must be 'default' or 'small', got {self.preset!r}")
+        if self.view_prediction_type not in ("epsilon", "sample"):
+            raise ValueError(
+                f"--view-prediction-type must be 'epsilon' or 'sample', got {self.view_prediction_type!r}"
+            )
         for name in ("n_demos", "train_steps", "batch_size", "n_episodes", "episode_length", "n_calibration"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
@@ -180,6 +184,10 @@ def check_config(out: Path, config: BenchmarkConfig) -> None:
         # Evaluation sizes may grow on resume (more episodes, more tasks); everything else must match.
         growable = {"n_episodes", "tasks", "methods", "device", "num_workers"}
         defaults = BenchmarkConfig().to_dict()  # a setting added since the folder was made has its default
+        # Folders made before pi_v's output was a setting, or while its default was "the policy's
+        # prediction_type", trained pi_v with x0.
+        if saved.get("view_prediction_type") is None:
+            saved["view_prediction_type"] = "sample"
         saved = {**defaults, **saved}
         diff = [k for k in current if k not in growable and saved[k] != current[k]]
         if diff:
@@ -293,8 +301,7 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
             cmd.append(f"--policy.num_heads={config.num_heads}")
         if config.relative_actions:
             cmd.append("--policy.relative_actions=true")
-        if config.view_prediction_type is not None:
-            cmd.append(f"--policy.view_prediction_type={config.view_prediction_type}")
+        cmd.append(f"--policy.view_prediction_type={config.view_prediction_type}")
         run_logged(cmd, log, append=True)
     if _last_step(train_dir) < steps:
         raise RuntimeError(f"{log}: lerobot-train stopped at step {_last_step(train_dir)} of {steps}")
@@ -1136,8 +1143,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--view-prediction-type",
         choices=["epsilon", "sample"],
-        help="pi_v's network output (default: the policy's prediction_type, x0 = 'sample'); epsilon "
-        "spreads SVDD's candidates further (docs/results.md)",
+        help=f"pi_v's network output (default {d.view_prediction_type}, the policy's); 'sample' (x0) "
+        "gives SVDD less diverse candidates (docs/results.md)",
     )
     p.add_argument("--steps", type=int, help=f"training steps (default {d.train_steps})")
     p.add_argument("--batch-size", type=int, help=f"training batch size (default {d.batch_size})")

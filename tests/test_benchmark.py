@@ -176,6 +176,26 @@ def test_threads_line_says_which_evaluations_did_not_log_their_threads():
     assert "not logged" in line(results([], []))
 
 
+def test_folders_made_before_pi_vs_output_was_a_setting_resume_as_x0(tmp_path):
+    """A saved ``view_prediction_type`` of None (or none at all) meant the policy's x0 then."""
+    from lerobot_egoavflow.benchmark import BenchmarkConfig, check_config
+
+    saved = BenchmarkConfig(tasks=(TASK,)).to_dict()
+    for legacy in (
+        {**saved, "view_prediction_type": None},
+        {k: v for k, v in saved.items() if k != "view_prediction_type"},
+    ):
+        out = tmp_path / str(len(legacy))
+        out.mkdir()
+        (out / "config.json").write_text(json.dumps(legacy))
+        with pytest.raises(ValueError, match="view_prediction_type: saved 'sample', now 'epsilon'"):
+            check_config(out, BenchmarkConfig(tasks=(TASK,)))
+        check_config(out, BenchmarkConfig(tasks=(TASK,), view_prediction_type="sample"))
+        assert json.loads((out / "config.json").read_text())["view_prediction_type"] == "sample"
+    with pytest.raises(ValueError, match="--view-prediction-type must be"):
+        BenchmarkConfig(view_prediction_type="v_prediction")
+
+
 # ---------------------------------------------------------------------------------------------- --quick
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):

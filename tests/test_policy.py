@@ -87,6 +87,7 @@ def test_config_defaults_follow_the_paper_and_public_code():
         "sample",
     )
     assert cfg.num_inference_steps == 10 and cfg.view_sampling == "svdd" and not cfg.relative_actions
+    assert cfg.view_prediction_type == "epsilon"  # pi_v alone (docs/results.md)
     assert (cfg.num_candidates, cfg.svdd_eta, cfg.svdd_alpha) == (10, 1.0, 0.0)
     opt, sched = cfg.get_optimizer_preset(), cfg.get_scheduler_preset()
     assert (type(opt).__name__, opt.lr, opt.weight_decay) == ("AdamWConfig", 1e-4, 1e-2)
@@ -172,16 +173,21 @@ def test_missing_features_give_one_error_naming_them(tmp_path):
 
 def test_view_policy_alone_can_predict_epsilon():
     """``view_prediction_type`` sets pi_v's network output (training target and samplers) only."""
-    policy = EgoAVFlowPolicy(features_config(view_prediction_type="epsilon"))
-    kinds = {
-        name: (
-            m.prediction_type,
-            m.train_scheduler.config.prediction_type,
-            m.sample_scheduler.config.prediction_type,
-        )
-        for name, m in policy.models.items()
-    }
-    assert kinds == {"robot": ("sample",) * 3, "flow": ("sample",) * 3, "view": ("epsilon",) * 3}
+
+    def kinds(policy):
+        return {
+            name: (
+                m.prediction_type,
+                m.train_scheduler.config.prediction_type,
+                m.sample_scheduler.config.prediction_type,
+            )
+            for name, m in policy.models.items()
+        }
+
+    same = {name: ("sample",) * 3 for name in ("robot", "flow", "view")}
+    assert kinds(EgoAVFlowPolicy(features_config(view_prediction_type=None))) == same  # prediction_type
+    policy = EgoAVFlowPolicy(features_config())
+    assert kinds(policy) == {**same, "view": ("epsilon",) * 3}
     view = policy.models["view"]
     view.net.forward = lambda noisy, t, conditions: torch.zeros_like(noisy)  # loss = mean(target^2)
     x0 = torch.full((64, view.config.horizon, view.sample_dim), 5.0)

@@ -73,7 +73,7 @@ class EgoAVFlowConfig(PreTrainedConfig):
     beta_start: float = 1e-4  # first beta (linear schedules only)
     beta_end: float = 0.02  # last beta (linear schedules only)
     prediction_type: str = "sample"  # network output: "sample" (x0, as RDT) or "epsilon" (the public code)
-    view_prediction_type: str | None = None  # pi_v's network output; None: prediction_type
+    view_prediction_type: str | None = "epsilon"  # pi_v's output (docs/results.md); None: prediction_type
     clip_sample: bool = False  # clip x0 while sampling (off: mean-std data is not bounded to [-1, 1])
     clip_sample_range: float = 1.0  # clipping range when clip_sample is on
     num_inference_steps: int = 10  # K, DDIM steps per sample
