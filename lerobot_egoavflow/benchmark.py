@@ -567,11 +567,11 @@ def stage_start_pose(task: str, dataset: Path, config: BenchmarkConfig, state: T
 
 
 def training_fit(runner: PolicyRunner, dataset_root: Path, repo_id: str, max_samples: int = 100) -> dict:
-    """How closely pi_r's sampled gripper plans reproduce its own training demonstrations.
+    """How closely pi_r's sampled gripper plans and f's flow reproduce their own training demonstrations.
 
     Evidence for the failure breakdown: a policy that cannot replay its training data will not grasp.
     On up to ``max_samples`` evenly spaced training frames, one seeded plan each (``predict_action_chunk``
-    with the prior view sampler; only pi_r's part is scored) against the demonstrated chunk:
+    with the prior view sampler; pi_v's part is not scored) against the demonstrated chunk:
     mean position error over the chunk and at its first step, and at the first closing step of chunks
     that start open (the grasp moment, against the env's 2 cm grasp tolerance). Baselines: the
     dataset's mean position (an unconditioned model) and holding the current pose.
