@@ -18,6 +18,10 @@ candidates), ``r_vis.png``, ``failures.png`` and ``<task>/coverage.png``.
 Every stage is checkpointed under ``<out>/<task>/`` (``state.json`` records finished stages,
 ``eval/<method>.jsonl`` one line per finished episode, lerobot-train's own checkpoints), so an
 interrupted run continues where it stopped when started again with the same arguments.
+
+Evaluation variants (``--n-action-steps``, ``--oracle-tracking``) evaluate the trained policies of a
+folder once more under another setting, into ``<task>/eval_<variant>/`` and ``variants/<variant>/``:
+the ablations that tell why a method fails (docs/results.md).
 """
 
 from __future__ import annotations
@@ -78,6 +82,10 @@ class BenchmarkConfig:
     coverage_views: str = "library"  # fixed views of the coverage analysis: "library" or "ring"
     coverage_points: str = "object"  # query points coverage counts: "object" or "all"
     coverage_max_views: int | None = None  # subsample the library views for the coverage analysis
+    # Evaluation variants (ablations of a trained folder; each has its own eval_<name>/ and
+    # variants/<name>/ outputs, and may differ from the folder's other evaluations):
+    n_action_steps: int | None = None  # H, steps executed per plan (None: the trained policy's, paper 12)
+    oracle_tracking: bool = False  # the policy observes every query point at its true position, seen
     quick: bool = False  # the small version (set by --quick)
 
     def __post_init__(self):
@@ -98,6 +106,8 @@ class BenchmarkConfig:
         for name in ("n_demos", "train_steps", "batch_size", "n_episodes", "episode_length", "n_calibration"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.n_action_steps is not None and self.n_action_steps < 1:
+            raise ValueError(f"--n-action-steps must be at least 1, got {self.n_action_steps}")
 
     @property
     def eval_seeds(self) -> list[int]:
@@ -116,6 +126,25 @@ class BenchmarkConfig:
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @property
+    def variant(self) -> str:
+        """The evaluation variant's name ("" for the benchmark itself): ``H6``, ``oracle``, ``H6_oracle``."""
+        parts = [f"H{self.n_action_steps}"] if self.n_action_steps is not None else []
+        return "_".join(parts + (["oracle"] if self.oracle_tracking else []))
+
+
+EVALUATION_VARIANT_FIELDS = ("n_action_steps", "oracle_tracking")
+
+
+def eval_dir(task_dir: Path, config: BenchmarkConfig) -> Path:
+    """Where a task's episode records go: ``eval/``, or ``eval_<variant>/`` for an evaluation variant."""
+    return task_dir / (f"eval_{config.variant}" if config.variant else "eval")
+
+
+def outputs_dir(out: Path, config: BenchmarkConfig) -> Path:
+    """Where ``results.json`` and its tables and figures go: ``out``, or ``out/variants/<variant>``."""
+    return out / "variants" / config.variant if config.variant else out
 
 
 def quick_config(tasks: tuple[str, ...] = ("spray",)) -> BenchmarkConfig:
@@ -181,8 +210,9 @@ def check_config(out: Path, config: BenchmarkConfig) -> None:
     current = config.to_dict()
     if path.exists():
         saved = json.loads(path.read_text())
-        # Evaluation sizes may grow on resume (more episodes, more tasks); everything else must match.
-        growable = {"n_episodes", "tasks", "methods", "device", "num_workers"}
+        # Evaluation sizes may grow on resume (more episodes, more tasks) and evaluation variants have
+        # folders of their own; everything else must match.
+        growable = {"n_episodes", "tasks", "methods", "device", "num_workers", *EVALUATION_VARIANT_FIELDS}
         defaults = BenchmarkConfig().to_dict()  # a setting added since the folder was made has its default
         # Folders made before pi_v's output was a setting, or while its default was "the policy's
         # prediction_type", trained pi_v with x0.
@@ -197,7 +227,13 @@ def check_config(out: Path, config: BenchmarkConfig) -> None:
                 "rerun with the same arguments to resume, pass --fresh to start over, or choose another --out"
             )
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(path, current)
+    # config.json describes the folder (its training and main evaluation); a variant's settings are
+    # in its own results.json.
+    _write_json(path, {**current, **{k: defaults_of(k) for k in EVALUATION_VARIANT_FIELDS}})
+
+
+def defaults_of(name: str) -> Any:
+    return getattr(BenchmarkConfig(), name)
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -367,7 +403,17 @@ class PolicyRunner:
     each replan's plan (``policy.last_plan``) can be logged.
     """
 
-    def __init__(self, policy_dir: Path, env, device: str = "cpu", scene_mesh: bool = True):
+    def __init__(
+        self,
+        policy_dir: Path,
+        env,
+        device: str = "cpu",
+        scene_mesh: bool = True,
+        n_action_steps: int | None = None,
+        oracle_tracking: bool = False,
+    ):
+        """``n_action_steps`` overrides the trained H; ``oracle_tracking`` replaces the policy's flow
+        observation by perfect tracking (:meth:`EgoAVFlowEnv.perfect_flow_observation`)."""
         from lerobot.configs import PreTrainedConfig
         from lerobot.envs.factory import make_env_pre_post_processors
         from lerobot.policies.factory import make_pre_post_processors
@@ -378,6 +424,14 @@ class PolicyRunner:
 
         policy_cfg = PreTrainedConfig.from_pretrained(policy_dir)
         policy_cfg.device = device
+        if n_action_steps is not None:
+            if not 1 <= n_action_steps <= policy_cfg.horizon:
+                raise ValueError(
+                    f"{policy_dir}: n_action_steps must be in [1, horizon={policy_cfg.horizon}], "
+                    f"got {n_action_steps}"
+                )
+            policy_cfg.n_action_steps = n_action_steps
+        self.oracle_tracking = oracle_tracking
         self.policy = EgoAVFlowPolicy.from_pretrained(policy_dir, config=policy_cfg)
         self.policy.eval()
         self.preprocessor, self.postprocessor = make_pre_post_processors(
@@ -394,6 +448,9 @@ class PolicyRunner:
 
     def _batch(self, obs: dict) -> dict:
         from lerobot.envs.utils import preprocess_observation
+
+        if self.oracle_tracking:
+            obs = {**obs, "flow": self.env.perfect_flow_observation()}
 
         def add_batch_axis(x):
             return (
@@ -458,6 +515,8 @@ class PolicyRunner:
             env.task, method, seed, info, steps, replans, time.perf_counter() - t0, fixed_view
         )
         record["in_view_threshold"] = float(env.params.min_visible_fraction)
+        record["n_action_steps"] = int(policy.config.n_action_steps)
+        record["oracle_tracking"] = self.oracle_tracking
         # Another thread count changes torch's summation order and so the sampled plans in detail.
         record["torch_threads"] = torch.get_num_threads()
         return record
@@ -479,10 +538,14 @@ def plan_record(plan, t: int) -> dict:
 def step_record(env, info: dict, plan, j: int) -> dict:
     """Per step: visibility, IK flags, and the error of the plan's predicted flow at this step."""
     from lerobot_egoavflow.geometry.se3 import transform_points
+    from lerobot_egoavflow.sim.egoavflow_env import SIGHT_CATEGORIES
     from lerobot_egoavflow.sim.scene import T_MARKER_WORLD
 
     rec = {
         "visible_fraction": float(info["visible_fraction"]),
+        # The object's query points per SIGHT_CATEGORIES entry: visible, outside the image, or hidden
+        # by the WidowX, the Z1, the static scene or the object itself.
+        "sight": np.bincount(env.object_sight(), minlength=len(SIGHT_CATEGORIES)).tolist(),
         "r_vis": float(info["r_vis"]),
         "camera_unreachable": bool(info["camera_unreachable"]),
         "gripper_unreachable": bool(info["gripper_unreachable"]),
@@ -506,7 +569,10 @@ def episode_record(task, method, seed, info, steps, replans, wall_s, fixed_view)
         )
         errors = [s["flow_error_m"] for s in chunk if "flow_error_m" in s]
         rp["flow_error_m"] = float(np.mean(errors)) if errors else None
+    from lerobot_egoavflow.sim.egoavflow_env import SIGHT_CATEGORIES
+
     n = max(len(steps), 1)
+    sight = np.sum([s["sight"] for s in steps], axis=0) if steps else np.zeros(len(SIGHT_CATEGORIES))
     return {
         "task": task,
         "method": method,
@@ -523,6 +589,7 @@ def episode_record(task, method, seed, info, steps, replans, wall_s, fixed_view)
         "camera_unreachable_share": sum(s["camera_unreachable"] for s in steps) / n,
         "gripper_unreachable_share": sum(s["gripper_unreachable"] for s in steps) / n,
         "camera_ik_error_mean": float(np.mean([s["camera_ik_error"] for s in steps])) if steps else 0.0,
+        "sight_counts": {c: int(k) for c, k in zip(SIGHT_CATEGORIES, sight, strict=True)},
         "replans": replans,
         "wall_s": wall_s,
     }
@@ -658,10 +725,11 @@ def stage_fit(
 def stage_eval(
     runner: PolicyRunner, task_dir: Path, method: str, config: BenchmarkConfig, fixed_view: int
 ) -> list[dict]:
-    """Stage 4 for one method: the seeded episodes not yet in ``eval/<method>.jsonl``."""
+    """Stage 4 for one method: the seeded episodes not yet in ``eval/<method>.jsonl`` (or the
+    variant's ``eval_<variant>/``)."""
     from tqdm import tqdm
 
-    path = task_dir / "eval" / f"{method}.jsonl"
+    path = eval_dir(task_dir, config) / f"{method}.jsonl"
     path.parent.mkdir(exist_ok=True)
     stored = read_records(path)
     _rewrite_jsonl(path, stored)  # drops a line torn by a crash; episodes of other seeds are kept
@@ -729,6 +797,7 @@ def summarize_method(records: list[dict]) -> dict:
         ),
         "failures": failures,
         "camera_unreachable_share": mean_of([r["camera_unreachable_share"] for r in records]),
+        "sight_shares": sight_shares(records),
         "replans": len(replans),
         "realised_r_vis_per_replan": mean_of([rp["realised_r_vis"] for rp in replans]),
         "flow_error_m": mean_of([rp["flow_error_m"] for rp in replans]),
@@ -750,6 +819,17 @@ def summarize_method(records: list[dict]) -> dict:
             ),
         }
     return out
+
+
+def sight_shares(records: list[dict]) -> dict[str, float] | None:
+    """Share of the object's point-steps per sight category (visible, outside the image, hidden by
+    the WidowX, the Z1, the scene, the object itself), pooled over episodes; None for records written
+    before it was logged."""
+    if not records or not all("sight_counts" in r for r in records):
+        return None
+    totals = {c: sum(r["sight_counts"].get(c, 0) for r in records) for c in records[0]["sight_counts"]}
+    n = sum(totals.values())
+    return {c: (k / n if n else 0.0) for c, k in totals.items()}
 
 
 def success_ratio(successes: dict[str, int], method: str = "egoavflow") -> float | None:
@@ -872,6 +952,7 @@ def markdown_tables(results: dict) -> str:
             f"{c['per_step_best_coverage']:.2f} | {c['views_full_throughout']} | "
             f"{c['per_step_best_view_changes']} |\n"
         )
+    lines += sight_table(results)
     if "egoavflow" in methods:
         lines += [
             "\n### Logged SVDD candidates and plans\n",
@@ -908,6 +989,39 @@ def markdown_tables(results: dict) -> str:
                 f"{_f(f.get('flow_error_m'))} | {_f(f.get('flow_hold_baseline_m'))} |\n"
             )
     return "".join(lines)
+
+
+SIGHT_LABELS = {
+    "visible": "visible",
+    "outside_image": "outside the image",
+    "widowx": "behind the WidowX",
+    "z1": "behind the Z1",
+    "scene": "behind the scene (shelf, table, fixtures)",
+    "object": "behind the object itself",
+}
+
+
+def sight_table(results: dict) -> list[str]:
+    """Where the object's query points were over every step of every episode: what an out-of-view
+    failure comes from."""
+    rows = [
+        (t, m, results["tasks"][t]["methods"][m].get("sight_shares"))
+        for t in results["tasks"]
+        for m in results["config"]["methods"]
+    ]
+    logged = [r for r in rows if r[2]]
+    if not logged:
+        return []
+    categories = list(logged[0][2])
+    lines = [
+        "\n### Where the object's query points were (share of point-steps over all episodes)\n",
+        "| Task | Method | " + " | ".join(SIGHT_LABELS.get(c, c) for c in categories) + " |\n",
+        "|---|---|" + "---|" * len(categories) + "\n",
+    ]
+    for t, m, shares in rows:
+        cells = [f"{shares[c]:.0%}" for c in categories] if shares else ["n/a"] * len(categories)
+        lines.append(f"| {TASK_LABELS[t]} | {METHOD_LABELS[m]} | " + " | ".join(cells) + " |\n")
+    return lines
 
 
 def timing_table(results: dict) -> str:
@@ -1020,14 +1134,35 @@ def _threads_line(results: dict) -> str:
     return f"Evaluation torch threads: {', '.join(map(str, counts))}{note}.\n\n"
 
 
+def variant_line(config: dict) -> str:
+    """What an evaluation variant changes, in words ("" for the benchmark itself)."""
+    parts = []
+    if config.get("n_action_steps") is not None:
+        parts.append(f"H = {config['n_action_steps']} executed steps per plan, not the trained policy's own")
+    if config.get("oracle_tracking"):
+        parts.append(
+            "perfect tracking: the policy's flow observation holds every query point at its true "
+            "position, flagged seen (the env still scores what the camera sees)"
+        )
+    if not parts:
+        return ""
+    return "Evaluation variant of the trained policies: " + "; ".join(parts) + ".\n\n"
+
+
 def write_outputs(out: Path, results: dict) -> None:
-    """``results.json``, ``results.md``, ``r_vis.png`` and ``failures.png``."""
+    """``results.json``, ``results.md``, ``r_vis.png`` and ``failures.png`` in ``out`` (the results
+    folder, or a variant's ``variants/<name>``)."""
+    out.mkdir(parents=True, exist_ok=True)
     plot_r_vis(results, out / "r_vis.png")
     plot_failures(results, out / "failures.png")
     cfg = results["config"]
+    variant = results.get("variant")
+    to_root = "../../" if variant else ""  # the task folders are in the results folder
+    title = f"# EgoAVFlow simulation benchmark{' (--quick)' if cfg['quick'] else ''}"
     md = [
-        f"# EgoAVFlow simulation benchmark{' (--quick)' if results['config']['quick'] else ''}\n\n",
+        title + (f", evaluation variant `{variant}`" if variant else "") + "\n\n",
         f"Regenerate: `{results['command']}`\n\n",
+        variant_line(cfg),
         f"Episodes per task and method: {cfg['n_episodes']} (seeds {EVAL_SEED_BASE}.."
         f"{EVAL_SEED_BASE + cfg['n_episodes'] - 1}, the same for every method); policy `{cfg['preset']}` "
         f"preset, {cfg['train_steps']} training steps on {cfg['n_demos']} simulated human demonstrations "
@@ -1037,7 +1172,7 @@ def write_outputs(out: Path, results: dict) -> None:
         markdown_tables(results),
         timing_table(results),
         "\n![R_vis](r_vis.png)\n\n![failures](failures.png)\n\n",
-        *[f"![coverage {t}]({t}/coverage.png)\n\n" for t in results["tasks"]],
+        *[f"![coverage {t}]({to_root}{t}/coverage.png)\n\n" for t in results["tasks"]],
     ]
     (out / "results.md").write_text("".join(md))
     _write_json(out / "results.json", results)
@@ -1072,7 +1207,13 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
         say(f"[{task}] 5/5 evaluation: {', '.join(METHOD_LABELS[m] for m in config.methods)}")
         start = stage_start_pose(task, dataset, config, state)
         env = EgoAVFlowEnv(task, pixels=False, episode_length=config.episode_length, wx_start_pose=start)
-        runner = PolicyRunner(model, env, device=device)
+        runner = PolicyRunner(
+            model,
+            env,
+            device=device,
+            n_action_steps=config.n_action_steps,
+            oracle_tracking=config.oracle_tracking,
+        )
         fit = stage_fit(runner, task, dataset, config, state)
         method_results = {}
         for m in config.methods:
@@ -1096,6 +1237,7 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
         "schema_version": SCHEMA_VERSION,
         "command": command,
         "config": config.to_dict(),
+        "variant": config.variant or None,
         "device": device,
         "methods": {
             m: {"label": METHOD_LABELS[m], "view_sampling": METHOD_VIEW_SAMPLING[m]} for m in config.methods
@@ -1106,7 +1248,7 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
         "wall_s": time.perf_counter() - t_start,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    write_outputs(out, results)
+    write_outputs(outputs_dir(out, config), results)
     return results
 
 
@@ -1166,6 +1308,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--coverage-views", choices=["library", "ring"], help=f"default {d.coverage_views}")
     p.add_argument("--coverage-points", choices=["object", "all"], help=f"default {d.coverage_points}")
+    variants = p.add_argument_group(
+        "evaluation variants",
+        "ablations of the trained policies in a results folder: the same training, episodes in "
+        "<task>/eval_<variant>/ and tables in variants/<variant>/ (e.g. H6, oracle, H6_oracle)",
+    )
+    variants.add_argument(
+        "--n-action-steps",
+        type=int,
+        help="H, steps executed from each plan before replanning (default: the trained policy's, 12)",
+    )
+    variants.add_argument(
+        "--oracle-tracking",
+        action="store_true",
+        default=None,
+        help="the policy observes perfect tracking (every query point at its true position, flagged "
+        "seen): what pi_r does when the camera's view does not limit what it knows",
+    )
     return p
 
 
@@ -1190,6 +1349,8 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         "n_calibration": args.calibration,
         "coverage_views": args.coverage_views,
         "coverage_points": args.coverage_points,
+        "n_action_steps": args.n_action_steps,
+        "oracle_tracking": args.oracle_tracking,
     }
     names = {f.name for f in fields(BenchmarkConfig)}
     return replace(base, **{k: v for k, v in overrides.items() if v is not None and k in names})
@@ -1221,9 +1382,8 @@ def main(argv: list[str] | None = None) -> int:
     command = shlex.join(["egoavflow-benchmark", *argv])
     results = run_benchmark(args.out, config, command=command)
     print(markdown_tables(results))
-    print(
-        f"results: {args.out / 'results.json'}, {args.out / 'results.md'} ({results['wall_s'] / 60:.1f} min)"
-    )
+    where = outputs_dir(args.out, config)
+    print(f"results: {where / 'results.json'}, {where / 'results.md'} ({results['wall_s'] / 60:.1f} min)")
     return 0
 
 
@@ -1236,9 +1396,11 @@ __all__ = [
     "BenchmarkConfig",
     "PolicyRunner",
     "aggregate",
+    "eval_dir",
     "main",
     "markdown_tables",
     "mean_and_se",
+    "outputs_dir",
     "quick_config",
     "read_records",
     "run_benchmark",

@@ -248,6 +248,14 @@ def test_quick_benchmark_writes_every_output(quick_run):
                 assert len(rp["final_candidate_rewards"]) == 10 and len(rp["candidate_reward_max"]) == 10
             if m == "fixed":
                 assert r["fixed_view"] == task["best_fixed_view"]["view"]
+            # The object's points are counted once per step, visible as often as the env said.
+            total = sum(r["sight_counts"].values())
+            assert total % r["steps"] == 0 and total > 0
+            assert r["sight_counts"]["visible"] / total == pytest.approx(
+                np.mean(r["visible_fraction"]), abs=1e-3
+            )
+            assert r["n_action_steps"] == 12 and r["oracle_tracking"] is False
+        assert sum(s["sight_shares"].values()) == pytest.approx(1.0)
         assert s["successes_in_image"] == sum(r["success_in_image"] for r in records)
     successes = {m: s["successes"] for m, s in task["methods"].items()}
     assert task["ratio_to_second_best"] == success_ratio(successes)
@@ -265,6 +273,7 @@ def test_quick_benchmark_writes_every_output(quick_run):
     fit = task["fit"]
     assert fit["samples"] >= 1 and fit["chunk_error_m"] >= 0 and fit["mean_position_baseline_m"] > 0
     assert "Object placed, visibility aside" in md
+    assert "Where the object's query points were" in md and "behind the WidowX" in md
     assert f"Evaluation torch threads: {benchmark.evaluation_threads(None)}." in md
     assert "Success with the object inside the image" in md
     assert len(task["start_pose"]["gripper_pose"]) == 10  # the demonstrations' typical start
@@ -382,3 +391,60 @@ def test_evaluation_threads_default_to_the_stages_setting(monkeypatch):
         evaluation_threads(None)
     with pytest.raises(ValueError, match="--threads must be >= 1"):
         evaluation_threads(0)
+
+
+def test_oracle_tracking_feeds_the_policy_the_true_points_and_h_sets_the_replanning(quick_run):
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+
+    env = EgoAVFlowEnv(TASK, pixels=False, episode_length=5)
+    model = quick_run / TASK / "train" / "checkpoints" / "last" / "pretrained_model"
+    runner = benchmark.PolicyRunner(model, env, n_action_steps=2, oracle_tracking=True)
+    fed, truth = [], []
+    env_preprocessor = runner.env_preprocessor
+
+    def spy(batch):
+        fed.append(np.asarray(batch[FLOW][0]))
+        truth.append(env.perfect_flow_observation())
+        return env_preprocessor(batch)
+
+    runner.env_preprocessor = spy
+    record = runner.run_episode(0, "hvi")
+    assert len(fed) == record["steps"] == 5
+    for observed, true in zip(fed, truth, strict=True):
+        np.testing.assert_allclose(observed, true, atol=1e-6)
+    assert [rp["executed_steps"] for rp in record["replans"]] == [2, 2, 1]
+    assert record["n_action_steps"] == 2 and record["oracle_tracking"] is True
+    with pytest.raises(ValueError, match=r"n_action_steps must be in \[1, horizon=24\], got 25"):
+        benchmark.PolicyRunner(model, env, n_action_steps=25)
+
+
+def test_evaluation_variant_writes_its_own_records_and_tables(quick_run):
+    out = quick_run
+    config_json = (out / "config.json").read_bytes()
+    main_records = {m: (out / TASK / "eval" / f"{m}.jsonl").read_bytes() for m in METHODS}
+    argv = ["--quick", "--out", str(out), "--methods", "hvi", "--n-action-steps", "4", "--oracle-tracking"]
+    assert benchmark.main(argv) == 0
+    records = benchmark.read_records(out / TASK / "eval_H4_oracle" / "hvi.jsonl")
+    n = json.loads(config_json)["n_episodes"]
+    assert [r["seed"] for r in records] == list(range(n))
+    for r in records:
+        assert r["n_action_steps"] == 4 and r["oracle_tracking"] is True
+        executed = [rp["executed_steps"] for rp in r["replans"]]
+        assert all(e == 4 for e in executed[:-1]) and 1 <= executed[-1] <= 4
+    # The folder's own evaluation and settings are untouched (config.json names the last methods run).
+    before, after = json.loads(config_json), json.loads((out / "config.json").read_text())
+    assert after["n_action_steps"] is None and after["oracle_tracking"] is False
+    assert {**after, "methods": before["methods"]} == before
+    for m in METHODS:
+        assert (out / TASK / "eval" / f"{m}.jsonl").read_bytes() == main_records[m]
+    variant = out / "variants" / "H4_oracle"
+    results = json.loads((variant / "results.json").read_text())
+    assert results["variant"] == "H4_oracle"
+    assert results["config"]["n_action_steps"] == 4 and results["config"]["oracle_tracking"] is True
+    assert results["tasks"][TASK]["methods"]["hvi"]["episodes"] == n
+    md = (variant / "results.md").read_text()
+    assert "evaluation variant `H4_oracle`" in md and "perfect tracking" in md and "H = 4" in md
+    assert f"![coverage {TASK}](../../{TASK}/coverage.png)" in md and (out / TASK / "coverage.png").is_file()
+    for name in ("r_vis.png", "failures.png"):
+        _png_ok(variant / name)
+    assert json.loads((out / "results.json").read_text())["variant"] is None

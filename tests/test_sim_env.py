@@ -270,3 +270,90 @@ def test_arm_starts_at_the_reachable_pose_given_as_start_pose(env):
     with pytest.raises(ValueError, match="wx_start_pose must be 10 finite numbers"):
         EgoAVFlowEnv("spray", episode_length=4, wx_start_pose=[0.0] * 9, **SMALL)
     started.close()
+
+
+def test_sight_categories_name_the_blocking_geoms_group():
+    from lerobot_egoavflow.sim.egoavflow_env import SIGHT_CATEGORIES, sight_categories
+    from lerobot_egoavflow.sim.scene import GROUP_HAND, GROUP_OBJECT, GROUP_SCENE, GROUP_WIDOWX, GROUP_Z1
+
+    geom_group = np.array([GROUP_SCENE, GROUP_OBJECT, GROUP_WIDOWX, GROUP_Z1, GROUP_HAND])
+    in_view = np.array([True, True, True, True, True, True, False, False])
+    blocker = np.array([-1, 0, 1, 2, 3, 4, -1, 2])
+    names = [SIGHT_CATEGORIES[i] for i in sight_categories(in_view, blocker, geom_group)]
+    assert names == [
+        "visible",
+        "scene",
+        "object",
+        "widowx",
+        "z1",
+        "scene",
+        "outside_image",
+        "outside_image",
+    ]
+
+
+def test_object_sight_agrees_with_the_flow_indicator_and_mj_ray(env):
+    """Visible exactly where the env's indicator says so; a hidden point's category is the group of
+    the geom one mj_ray per point hits first; an object moved behind the shelf is hidden by the scene."""
+    from lerobot_egoavflow.sim.egoavflow_env import SIGHT_CATEGORIES
+    from lerobot_egoavflow.sim.scene import GROUP_OBJECT, GROUP_SCENE, GROUP_WIDOWX, GROUP_Z1
+
+    name_of_group = {GROUP_SCENE: "scene", GROUP_OBJECT: "object", GROUP_WIDOWX: "widowx", GROUP_Z1: "z1"}
+    k = env.task_spec.n_object_points
+    model, data = env.scene.model, env.scene.data
+
+    def by_ray() -> list[str]:
+        T_world_cam = env.T_world_cam()
+        points = env.task_spec.points_world(env.object_pose_world())[:k]
+        uv, z = env.camera.project(transform_points(invert_transform(T_world_cam), points))
+        names = []
+        for p, (u, v), zi in zip(points, uv, z, strict=True):
+            if not (zi > 0 and 0 <= u < env.camera.width and 0 <= v < env.camera.height):
+                names.append("outside_image")
+                continue
+            geomid = np.zeros(1, dtype=np.int32)
+            vec = p - T_world_cam[:3, 3]
+            d = mujoco.mj_ray(
+                model, data, T_world_cam[:3, 3], vec, None, 1, env.z1.camera_housing_body, geomid
+            )
+            clear = d < 0 or d >= 1.0 - 0.01 / np.linalg.norm(vec)
+            names.append("visible" if clear else name_of_group[int(model.geom_group[geomid[0]])])
+        return names
+
+    for seed in range(3):
+        _, info = env.reset(seed=seed)
+        a = hold_action(env)
+        for _ in range(4):
+            sight = env.object_sight()
+            assert [SIGHT_CATEGORIES[i] for i in sight] == by_ray()
+            np.testing.assert_array_equal(sight == 0, info["visible"][:k])
+            a[10:13] += np.float32(0.05) * np.array([1.0, -0.5, 0.3], dtype=np.float32)
+            _, _, _, _, info = env.step(a)
+    # The object pushed along the line of sight to the far side of a scene geom in the image.
+    env.reset(seed=0)
+    cam = env.T_world_cam()[:3, 3]
+    T_world_obj = env.object_pose_world().copy()
+    ray = T_world_obj[:3, 3] - cam
+    scene_geoms = [g for g in range(model.ngeom) if model.geom_group[g] == GROUP_SCENE]
+    off_ray = [
+        np.linalg.norm(np.cross(data.geom_xpos[g] - cam, ray)) / np.linalg.norm(ray) for g in scene_geoms
+    ]
+    nearest = scene_geoms[int(np.argmin(off_ray))]
+    T_world_obj[:3, 3] = cam + 1.6 * (data.geom_xpos[nearest] - cam)
+    env.scene.set_object_pose(env._obj, T_world_obj)
+    env.scene.forward()
+    assert [SIGHT_CATEGORIES[i] for i in env.object_sight()] == ["scene"] * k == by_ray()
+    np.testing.assert_array_equal(env.perfect_flow_observation()[:, 3], 1.0)
+
+
+def test_perfect_tracking_is_the_true_points_all_seen(env):
+    """Where the env's camera sees a point, its flow observation and the perfect tracker's agree."""
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        perfect = env.perfect_flow_observation()
+        assert perfect.shape == obs["flow"].shape and perfect.dtype == obs["flow"].dtype
+        points = env.task_spec.points_world(env.object_pose_world())
+        np.testing.assert_allclose(perfect[:, :3], transform_points(T_MARKER_WORLD, points), atol=1e-6)
+        np.testing.assert_array_equal(perfect[:, 3], 1.0)
+        seen = info["visible"]
+        np.testing.assert_allclose(perfect[seen, :3], obs["flow"][seen, :3], atol=1e-6)

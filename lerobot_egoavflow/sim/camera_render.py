@@ -31,7 +31,7 @@ def geomgroup_mask(include: tuple[int, ...] | None = None, exclude: tuple[int, .
     return mask
 
 
-def segment_visible(
+def segment_blockers(
     model: mujoco.MjModel,
     data: mujoco.MjData,
     origin_w3: np.ndarray,
@@ -40,7 +40,8 @@ def segment_visible(
     geomgroup: np.ndarray | None = None,
     surface_eps: float = 0.01,
 ) -> np.ndarray:
-    """Unobstructed line of sight from ``origin_w3`` to each of ``points_n3`` (world frame), ``(N,)`` bool.
+    """The geom that blocks the line of sight from ``origin_w3`` to each of ``points_n3`` (world
+    frame), ``(N,)`` int, ``-1`` where the segment is clear.
 
     The segment is tested up to ``surface_eps`` metres short of the point, so the surface a point
     lies on does not hide it, while any other surface (the far side of its own object included) does.
@@ -50,7 +51,7 @@ def segment_visible(
     vec = np.ascontiguousarray(np.asarray(points_n3, dtype=np.float64) - origin)
     n = len(vec)
     if n == 0:
-        return np.zeros(0, dtype=bool)
+        return np.zeros(0, dtype=np.int32)
     length = np.linalg.norm(vec, axis=-1)
     geomid = np.empty(n, dtype=np.int32)
     dist = np.empty(n, dtype=np.float64)
@@ -60,7 +61,21 @@ def segment_visible(
     )
     # dist is the ray parameter in units of |vec|: the point itself is at 1.
     free_until = 1.0 - surface_eps / np.maximum(length, 1e-9)
-    return (geomid < 0) | (dist >= free_until)
+    return np.where((geomid < 0) | (dist >= free_until), -1, geomid).astype(np.int32)
+
+
+def segment_visible(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    origin_w3: np.ndarray,
+    points_n3: np.ndarray,
+    body_exclude: int = -1,
+    geomgroup: np.ndarray | None = None,
+    surface_eps: float = 0.01,
+) -> np.ndarray:
+    """Unobstructed line of sight from ``origin_w3`` to each of ``points_n3``, ``(N,)`` bool
+    (:func:`segment_blockers` finds no blocking geom)."""
+    return segment_blockers(model, data, origin_w3, points_n3, body_exclude, geomgroup, surface_eps) < 0
 
 
 def points_in_view(

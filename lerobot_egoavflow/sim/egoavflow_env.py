@@ -60,12 +60,45 @@ from lerobot_egoavflow.geometry.pose_vector import (
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform, transform_points
 from lerobot_egoavflow.robots.config import WIDOWX_250S, Z1_D435
 from lerobot_egoavflow.robots.kinematics import IKConfig, RobotKinematics
-from lerobot_egoavflow.sim.camera_render import RayCastCamera, points_in_view, segment_visible
-from lerobot_egoavflow.sim.scene import T_MARKER_WORLD, T_WORLD_MARKER, ArmHandle, SimScene
+from lerobot_egoavflow.sim.camera_render import (
+    RayCastCamera,
+    points_in_view,
+    segment_blockers,
+    segment_visible,
+)
+from lerobot_egoavflow.sim.scene import (
+    GROUP_OBJECT,
+    GROUP_SCENE,
+    GROUP_WIDOWX,
+    GROUP_Z1,
+    T_MARKER_WORLD,
+    T_WORLD_MARKER,
+    ArmHandle,
+    SimScene,
+)
 from lerobot_egoavflow.sim.tasks import TASK_NAMES, Task
 from lerobot_egoavflow.sim.viewpoints import look_at_world, viewpoint_library
 
 FAILURES = ("none", "grasp_failure", "out_of_view", "object_pose_failure")
+# Where one of the object's query points is for the camera (EgoAVFlowEnv.object_sight): visible,
+# outside the image, or in it behind the WidowX, the Z1, the static scene (table, shelf, fixtures)
+# or the object's own far side.
+SIGHT_CATEGORIES = ("visible", "outside_image", "widowx", "z1", "scene", "object")
+_SIGHT_OF_GROUP = {GROUP_WIDOWX: "widowx", GROUP_Z1: "z1", GROUP_SCENE: "scene", GROUP_OBJECT: "object"}
+
+
+def sight_categories(in_view_n: np.ndarray, blocker_n: np.ndarray, geom_group: np.ndarray) -> np.ndarray:
+    """``(N,)`` indices into :data:`SIGHT_CATEGORIES` from each point's in-image flag and blocking geom
+    (``-1``: clear; :func:`segment_blockers`), by the blocking geom's group (``geom_group``: the
+    model's, per geom)."""
+    code = {group: SIGHT_CATEGORIES.index(name) for group, name in _SIGHT_OF_GROUP.items()}
+    # Any other group (the demonstrations' hand, parked under the table in the env) counts as scene.
+    other = SIGHT_CATEGORIES.index("scene")
+    blocked_by = np.array(
+        [code.get(int(geom_group[b]), other) if b >= 0 else 0 for b in np.asarray(blocker_n)], dtype=np.int64
+    )
+    return np.where(~np.asarray(in_view_n, dtype=bool), 1, blocked_by)
+
 
 # The gripper-equivalent frame of the dataset (the hand frame of the converted human data: origin
 # between the thumb's and index finger's knuckles) sits this far behind the WidowX tool point along
@@ -400,6 +433,23 @@ class EgoAVFlowEnv(gym.Env):
         """Per point: unobstructed line of sight (true geometry) AND inside the image, ``(N,)`` bool."""
         return self._sight(points_world, T_world_cam, data)[1]
 
+    def object_sight(self) -> np.ndarray:
+        """Where each of the object's query points is for the camera now, ``(K,)`` indices into
+        :data:`SIGHT_CATEGORIES` (what hides the object when an episode fails out of view)."""
+        sc = self.scene
+        points = self.task_spec.points_world(sc.object_pose(self._obj))[: self.task_spec.n_object_points]
+        T_world_cam = self.T_world_cam()
+        in_view = points_in_view(points, T_world_cam, self.camera, self._margin_px)
+        blockers = segment_blockers(
+            sc.model,
+            sc.data,
+            T_world_cam[:3, 3],
+            points,
+            body_exclude=self.z1.camera_housing_body,
+            surface_eps=self.params.los_surface_eps,
+        )
+        return sight_categories(in_view, blockers, sc.model.geom_group)
+
     def _sight(
         self, points_world: np.ndarray, T_world_cam: np.ndarray, data: mujoco.MjData | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -489,6 +539,14 @@ class EgoAVFlowEnv(gym.Env):
     def object_pose_world(self) -> np.ndarray:
         return self.scene.object_pose(self._obj)
 
+    def perfect_flow_observation(self) -> np.ndarray:
+        """The ``flow`` observation ``(N, 4)`` of a perfect tracker: every query point at its true
+        position (marker frame), flagged seen. The benchmark's ``--oracle-tracking`` feeds it to the
+        policy to separate what pi_r can do from what the camera lets it see."""
+        points = self.task_spec.points_world(self.object_pose_world())
+        flow = np.concatenate([transform_points(T_MARKER_WORLD, points), np.ones((len(points), 1))], axis=1)
+        return _box(flow, 2.0)
+
     # ------------------------------------------------------------------ rendering
     def render(self) -> np.ndarray:
         """An overview of the table and the D435's view side by side, ``(H, 2W, 3)`` uint8.
@@ -526,4 +584,4 @@ def _box(x: np.ndarray, bound: float) -> np.ndarray:
     return np.clip(np.asarray(x, dtype=np.float64), -bound, bound).astype(np.float32)
 
 
-__all__ = ["FAILURES", "EgoAVFlowEnv", "EnvParams"]
+__all__ = ["FAILURES", "SIGHT_CATEGORIES", "EgoAVFlowEnv", "EnvParams", "sight_categories"]
