@@ -208,12 +208,12 @@ def check_config(out: Path, config: BenchmarkConfig) -> None:
     """Refuse to mix two configurations in one results folder (resume needs the same arguments)."""
     path = out / "config.json"
     current = config.to_dict()
+    defaults = BenchmarkConfig().to_dict()  # a setting added since the folder was made has its default
     if path.exists():
         saved = json.loads(path.read_text())
         # Evaluation sizes may grow on resume (more episodes, more tasks) and evaluation variants have
         # folders of their own; everything else must match.
         growable = {"n_episodes", "tasks", "methods", "device", "num_workers", *EVALUATION_VARIANT_FIELDS}
-        defaults = BenchmarkConfig().to_dict()  # a setting added since the folder was made has its default
         # Folders made before pi_v's output was a setting, or while its default was "the policy's
         # prediction_type", trained pi_v with x0.
         if saved.get("view_prediction_type") is None:
@@ -229,11 +229,7 @@ def check_config(out: Path, config: BenchmarkConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
     # config.json describes the folder (its training and main evaluation); a variant's settings are
     # in its own results.json.
-    _write_json(path, {**current, **{k: defaults_of(k) for k in EVALUATION_VARIANT_FIELDS}})
-
-
-def defaults_of(name: str) -> Any:
-    return getattr(BenchmarkConfig(), name)
+    _write_json(path, {**current, **{k: defaults[k] for k in EVALUATION_VARIANT_FIELDS}})
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -560,6 +556,8 @@ def step_record(env, info: dict, plan, j: int) -> dict:
 
 def episode_record(task, method, seed, info, steps, replans, wall_s, fixed_view) -> dict:
     """The JSON line of one episode (``eval/<method>.jsonl``)."""
+    from lerobot_egoavflow.sim.egoavflow_env import SIGHT_CATEGORIES
+
     for rp in replans:
         chunk = rp.pop("_steps", [])
         rp["executed_steps"] = len(chunk)
@@ -569,8 +567,6 @@ def episode_record(task, method, seed, info, steps, replans, wall_s, fixed_view)
         )
         errors = [s["flow_error_m"] for s in chunk if "flow_error_m" in s]
         rp["flow_error_m"] = float(np.mean(errors)) if errors else None
-    from lerobot_egoavflow.sim.egoavflow_env import SIGHT_CATEGORIES
-
     n = max(len(steps), 1)
     sight = np.sum([s["sight"] for s in steps], axis=0) if steps else np.zeros(len(SIGHT_CATEGORIES))
     return {
