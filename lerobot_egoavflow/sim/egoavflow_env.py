@@ -64,7 +64,6 @@ from lerobot_egoavflow.sim.camera_render import (
     RayCastCamera,
     points_in_view,
     segment_blockers,
-    segment_visible,
 )
 from lerobot_egoavflow.sim.scene import (
     GROUP_OBJECT,
@@ -91,13 +90,14 @@ def sight_categories(in_view_n: np.ndarray, blocker_n: np.ndarray, geom_group: n
     """``(N,)`` indices into :data:`SIGHT_CATEGORIES` from each point's in-image flag and blocking geom
     (``-1``: clear; :func:`segment_blockers`), by the blocking geom's group (``geom_group``: the
     model's, per geom)."""
-    code = {group: SIGHT_CATEGORIES.index(name) for group, name in _SIGHT_OF_GROUP.items()}
     # Any other group (the demonstrations' hand, parked under the table in the env) counts as scene.
-    other = SIGHT_CATEGORIES.index("scene")
-    blocked_by = np.array(
-        [code.get(int(geom_group[b]), other) if b >= 0 else 0 for b in np.asarray(blocker_n)], dtype=np.int64
-    )
-    return np.where(~np.asarray(in_view_n, dtype=bool), 1, blocked_by)
+    size = max(int(np.max(geom_group, initial=0)), *_SIGHT_OF_GROUP) + 1
+    code_of_group = np.full(size, SIGHT_CATEGORIES.index("scene"))
+    for group, name in _SIGHT_OF_GROUP.items():
+        code_of_group[group] = SIGHT_CATEGORIES.index(name)
+    blocker_n = np.asarray(blocker_n)
+    blocked_by = np.where(blocker_n >= 0, code_of_group[np.asarray(geom_group)[np.maximum(blocker_n, 0)]], 0)
+    return np.where(~np.asarray(in_view_n, dtype=bool), 1, blocked_by).astype(np.int64)
 
 
 # The gripper-equivalent frame of the dataset (the hand frame of the converted human data: origin
@@ -436,35 +436,30 @@ class EgoAVFlowEnv(gym.Env):
     def object_sight(self) -> np.ndarray:
         """Where each of the object's query points is for the camera now, ``(K,)`` indices into
         :data:`SIGHT_CATEGORIES` (what hides the object when an episode fails out of view)."""
-        sc = self.scene
-        points = self.task_spec.points_world(sc.object_pose(self._obj))[: self.task_spec.n_object_points]
+        points = self.task_spec.points_world(self.object_pose_world())[: self.task_spec.n_object_points]
         T_world_cam = self.T_world_cam()
         in_view = points_in_view(points, T_world_cam, self.camera, self._margin_px)
-        blockers = segment_blockers(
-            sc.model,
-            sc.data,
-            T_world_cam[:3, 3],
-            points,
-            body_exclude=self.z1.camera_housing_body,
-            surface_eps=self.params.los_surface_eps,
-        )
-        return sight_categories(in_view, blockers, sc.model.geom_group)
+        return sight_categories(in_view, self._blockers(points, T_world_cam), self.scene.model.geom_group)
 
-    def _sight(
+    def _blockers(
         self, points_world: np.ndarray, T_world_cam: np.ndarray, data: mujoco.MjData | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Per point ``(N,)`` bool: inside the image, and visible (inside the image AND line of sight)."""
-        d = self.scene.data if data is None else data
-        in_view = points_in_view(points_world, T_world_cam, self.camera, self._margin_px)
-        los = segment_visible(
+    ) -> np.ndarray:
+        """Per point the geom hiding it from the camera (true geometry), ``(N,)`` int, -1 where clear."""
+        return segment_blockers(
             self.scene.model,
-            d,
+            self.scene.data if data is None else data,
             T_world_cam[:3, 3],
             points_world,
             body_exclude=self.z1.camera_housing_body,
             surface_eps=self.params.los_surface_eps,
         )
-        return in_view, in_view & los
+
+    def _sight(
+        self, points_world: np.ndarray, T_world_cam: np.ndarray, data: mujoco.MjData | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per point ``(N,)`` bool: inside the image, and visible (inside the image AND line of sight)."""
+        in_view = points_in_view(points_world, T_world_cam, self.camera, self._margin_px)
+        return in_view, in_view & (self._blockers(points_world, T_world_cam, data) < 0)
 
     def _observation(self) -> dict:
         sc = self.scene
