@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_egoavflow.paired_comparison import compare_methods, wilson_interval
 from lerobot_egoavflow.sim.tasks import TASK_NAMES
 from lerobot_egoavflow.stages import console_script, run_logged, warmup_steps
 
@@ -771,10 +772,16 @@ def summarize_method(records: list[dict]) -> dict:
         "episodes": len(records),
         "successes": sum(r["success"] for r in records),
         "success_rate": (sum(r["success"] for r in records) / len(records)) if records else None,
+        "success_ci95": wilson_interval(sum(r["success"] for r in records), len(records)),
         # Placed with the object's points inside the image at every step, occlusion ignored (None for
         # records written before this was logged).
         "successes_in_image": (
             sum(r["success_in_image"] for r in records)
+            if records and all("success_in_image" in r for r in records)
+            else None
+        ),
+        "success_in_image_ci95": (
+            wilson_interval(sum(r["success_in_image"] for r in records), len(records))
             if records and all("success_in_image" in r for r in records)
             else None
         ),
@@ -839,6 +846,14 @@ def success_ratio(successes: dict[str, int], method: str = "egoavflow") -> float
     if best_other == 0:
         return None if successes[method] == 0 else float("inf")
     return successes[method] / best_other
+
+
+def paired_comparisons(records: dict[str, list[dict]], method: str = "egoavflow") -> dict[str, dict]:
+    """``method`` against every other method on the same seeded episodes (McNemar's exact test on
+    the successes, Wilcoxon on the per-episode R_vis; :mod:`lerobot_egoavflow.paired_comparison`)."""
+    if method not in records:
+        return {}
+    return {m: compare_methods(records[method], r) for m, r in records.items() if m != method}
 
 
 def aggregate(tasks: dict[str, dict], methods: tuple[str, ...]) -> dict:
@@ -921,6 +936,7 @@ def markdown_tables(results: dict) -> str:
         per_task = [results["tasks"][t]["methods"][m] for t in tasks]
         cells = [f"{s['r_vis_mean']:.3f} ± {s['r_vis_se']:.3f}" for s in per_task]
         lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(cells) + " |\n")
+    lines += paired_table(results)
     lines += [
         "\n### Failure breakdown (all tasks; section V-D)\n",
         "| Method | episodes | success | "
@@ -985,6 +1001,59 @@ def markdown_tables(results: dict) -> str:
                 f"{_f(f.get('flow_error_m'))} | {_f(f.get('flow_hold_baseline_m'))} |\n"
             )
     return "".join(lines)
+
+
+def _pct_interval(ci: list | tuple | None) -> str:
+    return "n/a" if ci is None else f"{ci[0]:.0%}-{ci[1]:.0%}"
+
+
+def _p(p: float | None) -> str:
+    return "n/a" if p is None else f"{p:.3f}" if p >= 0.001 else "<0.001"
+
+
+def paired_table(results: dict) -> list[str]:
+    """EgoAVFlow against each other method on the same seeds, per task and pooled over tasks:
+    discordant successes with McNemar's exact p, and the mean R_vis difference with Wilcoxon's p;
+    then every method's success rates with 95 % Wilson intervals."""
+    rows = [(TASK_LABELS[t], results["tasks"][t].get("paired") or {}) for t in results["tasks"]]
+    if len(results["tasks"]) > 1:
+        rows.append(("All tasks", results.get("paired_overall") or {}))
+    if not any(paired for _, paired in rows):
+        return []
+
+    def discordant(c: dict | None) -> str:
+        return "n/a" if c is None else f"{c['a_only']} / {c['b_only']} (p {_p(c['p_value'])})"
+
+    lines = [
+        "\n### EgoAVFlow against each method on the same seeds (paired, two-sided)\n",
+        "Successes only EgoAVFlow / only the other method had (McNemar's exact test on those seeds), and "
+        "the mean over seeds of EgoAVFlow's R_vis minus the other's (± 1 SE; Wilcoxon signed-rank).\n\n",
+        "| Task | against | pairs | success | success in the image | R_vis difference |\n",
+        "|---|---|---|---|---|---|\n",
+    ]
+    for label, paired in rows:
+        for m, c in paired.items():
+            d = c["r_vis"]
+            diff = "n/a" if d["mean"] is None else f"{d['mean']:+.3f} ± {d['se']:.3f} (p {_p(d['p_value'])})"
+            lines.append(
+                f"| {label} | {METHOD_LABELS[m]} | {c['pairs']} | {discordant(c['success'])} | "
+                f"{discordant(c['success_in_image'])} | {diff} |\n"
+            )
+    methods = results["config"]["methods"]
+    head = "| Method | " + " | ".join(TASK_LABELS[t] for t in results["tasks"]) + " |\n"
+    lines += [
+        "\n### Success rates with 95 % Wilson intervals (strict; in the image)\n",
+        head,
+        "|---|" + "---|" * len(results["tasks"]) + "\n",
+    ]
+    for m in methods:
+        per_task = [results["tasks"][t]["methods"][m] for t in results["tasks"]]
+        cells = [
+            f"{_pct_interval(s.get('success_ci95'))}; {_pct_interval(s.get('success_in_image_ci95'))}"
+            for s in per_task
+        ]
+        lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(cells) + " |\n")
+    return lines
 
 
 SIGHT_LABELS = {
@@ -1183,6 +1252,7 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
     t_start = time.perf_counter()
     device = config.resolved_device()
     tasks: dict[str, dict] = {}
+    all_records: dict[str, list[dict]] = {}
     for task in config.tasks:
         task_dir = out / task
         task_dir.mkdir(parents=True, exist_ok=True)
@@ -1211,10 +1281,11 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
             oracle_tracking=config.oracle_tracking,
         )
         fit = stage_fit(runner, task, dataset, config, state)
-        method_results = {}
+        method_results, records = {}, {}
         for m in config.methods:
-            records = stage_eval(runner, task_dir, m, config, fixed["view"])
-            method_results[m] = summarize_method(records)
+            records[m] = stage_eval(runner, task_dir, m, config, fixed["view"])
+            method_results[m] = summarize_method(records[m])
+            all_records.setdefault(m, []).extend(records[m])
         successes = {m: r["successes"] for m, r in method_results.items()}
         in_image = {m: r["successes_in_image"] for m, r in method_results.items()}
         tasks[task] = {
@@ -1228,6 +1299,7 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
             "methods": method_results,
             "ratio_to_second_best": success_ratio(successes),
             "ratio_to_second_best_in_image": (None if None in in_image.values() else success_ratio(in_image)),
+            "paired": paired_comparisons(records),
         }
     results = {
         "schema_version": SCHEMA_VERSION,
@@ -1240,6 +1312,7 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
         },
         "tasks": tasks,
         "overall": aggregate(tasks, config.methods),
+        "paired_overall": paired_comparisons(all_records),
         "files": {"results_md": "results.md", "r_vis_png": "r_vis.png", "failures_png": "failures.png"},
         "wall_s": time.perf_counter() - t_start,
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),

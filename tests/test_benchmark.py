@@ -261,8 +261,24 @@ def test_quick_benchmark_writes_every_output(quick_run):
     assert task["ratio_to_second_best"] == success_ratio(successes)
     in_image = {m: s["successes_in_image"] for m, s in task["methods"].items()}
     assert task["ratio_to_second_best_in_image"] == success_ratio(in_image)
+    # The paired comparison counts the seeds straight from the records.
+    mine = {r["seed"]: r for r in benchmark.read_records(out / TASK / "eval" / "egoavflow.jsonl")}
+    assert set(task["paired"]) == set(METHODS) - {"egoavflow"}
+    for m, c in task["paired"].items():
+        other = benchmark.read_records(out / TASK / "eval" / f"{m}.jsonl")
+        assert c["pairs"] == n
+        for key in ("success", "success_in_image"):
+            assert c[key]["a_only"] == sum(mine[r["seed"]][key] and not r[key] for r in other)
+            assert c[key]["b_only"] == sum(r[key] and not mine[r["seed"]][key] for r in other)
+        diff = np.mean([mine[r["seed"]]["r_vis_mean"] - r["r_vis_mean"] for r in other])
+        assert c["r_vis"]["mean"] == pytest.approx(diff)
+    assert results["paired_overall"] == task["paired"]  # one task: pooling changes nothing
+    for s in task["methods"].values():
+        lo, hi = s["success_ci95"]
+        assert lo <= s["success_rate"] <= hi
 
     md = (out / "results.md").read_text()
+    assert "EgoAVFlow against each method on the same seeds" in md and "95 % Wilson intervals" in md
     assert results["command"] in md
     assert "| Method | Spray |" in md
     for m in METHODS:
