@@ -1004,7 +1004,7 @@ def markdown_tables(results: dict) -> str:
 
 
 def _pct_interval(ci: list | tuple | None) -> str:
-    return "n/a" if ci is None else f"{ci[0]:.0%}-{ci[1]:.0%}"
+    return "n/a" if ci is None else f"{100 * ci[0]:.0f}-{100 * ci[1]:.0f} %"
 
 
 def _p(p: float | None) -> str:
