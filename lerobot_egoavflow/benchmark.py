@@ -850,10 +850,21 @@ def success_ratio(successes: dict[str, int], method: str = "egoavflow") -> float
 
 def paired_comparisons(records: dict[str, list[dict]], method: str = "egoavflow") -> dict[str, dict]:
     """``method`` against every other method on the same seeded episodes (McNemar's exact test on
-    the successes, Wilcoxon on the per-episode R_vis; :mod:`lerobot_egoavflow.paired_comparison`)."""
+    each outcome, Wilcoxon on the per-episode R_vis; :mod:`lerobot_egoavflow.paired_comparison`)."""
     if method not in records:
         return {}
     return {m: compare_methods(records[method], r) for m, r in records.items() if m != method}
+
+
+def variant_against_main(task_dir: Path, records: dict[str, list[dict]]) -> dict[str, dict]:
+    """Each method's variant episodes against the same method's episodes in ``task_dir/eval`` (the
+    folder's own evaluation, same policy and seeds), where those exist."""
+    out = {}
+    for m, r in records.items():
+        main = read_records(task_dir / "eval" / f"{m}.jsonl")
+        if main:
+            out[m] = compare_methods(r, main)
+    return out
 
 
 def aggregate(tasks: dict[str, dict], methods: tuple[str, ...]) -> dict:
@@ -1011,46 +1022,67 @@ def _p(p: float | None) -> str:
     return "n/a" if p is None else f"{p:.3f}" if p >= 0.001 else "<0.001"
 
 
-def paired_table(results: dict) -> list[str]:
-    """EgoAVFlow against each other method on the same seeds, per task and pooled over tasks:
-    discordant successes with McNemar's exact p, and the mean R_vis difference with Wilcoxon's p;
-    then every method's success rates with 95 % Wilson intervals."""
-    rows = [(TASK_LABELS[t], results["tasks"][t].get("paired") or {}) for t in results["tasks"]]
-    if len(results["tasks"]) > 1:
-        rows.append(("All tasks", results.get("paired_overall") or {}))
-    if not any(paired for _, paired in rows):
-        return []
+def _discordant(c: dict | None) -> str:
+    return "n/a" if c is None else f"{c['a_only']} / {c['b_only']} (p {_p(c['p_value'])})"
 
-    def discordant(c: dict | None) -> str:
-        return "n/a" if c is None else f"{c['a_only']} / {c['b_only']} (p {_p(c['p_value'])})"
 
+def _paired_rows(rows: list[tuple[str, str, dict]]) -> list[str]:
+    """One Markdown row per (task, what is compared against, :func:`compare_methods`'s result)."""
     lines = [
-        "\n### EgoAVFlow against each method on the same seeds (paired, two-sided)\n",
-        "Successes only EgoAVFlow / only the other method had (McNemar's exact test on those seeds), and "
-        "the mean over seeds of EgoAVFlow's R_vis minus the other's (± 1 SE; Wilcoxon signed-rank).\n\n",
-        "| Task | against | pairs | success | success in the image | R_vis difference |\n",
-        "|---|---|---|---|---|---|\n",
+        "| Task | against | pairs | success | success in the image | placed | grasp failure "
+        "| R_vis difference |\n",
+        "|---|---|---|---|---|---|---|---|\n",
     ]
-    for label, paired in rows:
-        for m, c in paired.items():
-            d = c["r_vis"]
-            diff = "n/a" if d["mean"] is None else f"{d['mean']:+.3f} ± {d['se']:.3f} (p {_p(d['p_value'])})"
-            lines.append(
-                f"| {label} | {METHOD_LABELS[m]} | {c['pairs']} | {discordant(c['success'])} | "
-                f"{discordant(c['success_in_image'])} | {diff} |\n"
-            )
-    methods = results["config"]["methods"]
+    for task, against, c in rows:
+        d = c["r_vis"]
+        diff = "n/a" if d["mean"] is None else f"{d['mean']:+.3f} ± {d['se']:.3f} (p {_p(d['p_value'])})"
+        cells = [_discordant(c.get(k)) for k in ("success", "success_in_image", "placed", "grasp_failure")]
+        lines.append(f"| {task} | {against} | {c['pairs']} | " + " | ".join(cells) + f" | {diff} |\n")
+    return lines
+
+
+def paired_table(results: dict) -> list[str]:
+    """EgoAVFlow against each other method on the same seeds, per task and pooled over tasks (and a
+    variant against the folder's own evaluation); then every method's success rates with 95 %
+    Wilson intervals."""
+    per_task = [(TASK_LABELS[t], results["tasks"][t].get("paired") or {}) for t in results["tasks"]]
+    if len(results["tasks"]) > 1:
+        per_task.append(("All tasks", results.get("paired_overall") or {}))
+    rows = [(task, METHOD_LABELS[m], c) for task, paired in per_task for m, c in paired.items()]
+    lines = []
+    if rows:
+        lines += [
+            "\n### EgoAVFlow against each method on the same seeds (paired, two-sided)\n",
+            "Per outcome, the seeds on which only EgoAVFlow / only the other method had it (McNemar's "
+            "exact test on those seeds), and the mean over seeds of EgoAVFlow's R_vis minus the other's "
+            "(± 1 SE; Wilcoxon signed-rank).\n\n",
+            *_paired_rows(rows),
+        ]
+    main = [
+        (TASK_LABELS[t], f"{METHOD_LABELS[m]}, own evaluation", c)
+        for t in results["tasks"]
+        for m, c in (results["tasks"][t].get("paired_with_main") or {}).items()
+    ]
+    if main:
+        lines += [
+            f"\n### Variant `{results.get('variant')}` against the folder's own evaluation (same policy, "
+            "same seeds, paired)\n",
+            "Per outcome, the seeds on which only the variant / only the folder's evaluation had it, "
+            "and the variant's R_vis minus the evaluation's.\n\n",
+            *_paired_rows(main),
+        ]
+    if not lines:
+        return []
     head = "| Method | " + " | ".join(TASK_LABELS[t] for t in results["tasks"]) + " |\n"
     lines += [
         "\n### Success rates with 95 % Wilson intervals (strict; in the image)\n",
         head,
         "|---|" + "---|" * len(results["tasks"]) + "\n",
     ]
-    for m in methods:
-        per_task = [results["tasks"][t]["methods"][m] for t in results["tasks"]]
+    for m in results["config"]["methods"]:
         cells = [
             f"{_pct_interval(s.get('success_ci95'))}; {_pct_interval(s.get('success_in_image_ci95'))}"
-            for s in per_task
+            for s in (results["tasks"][t]["methods"][m] for t in results["tasks"])
         ]
         lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(cells) + " |\n")
     return lines
@@ -1300,6 +1332,8 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
             "ratio_to_second_best": success_ratio(successes),
             "ratio_to_second_best_in_image": (None if None in in_image.values() else success_ratio(in_image)),
             "paired": paired_comparisons(records),
+            # An evaluation variant against the folder's own evaluation of the same methods.
+            "paired_with_main": variant_against_main(task_dir, records) if config.variant else None,
         }
     results = {
         "schema_version": SCHEMA_VERSION,

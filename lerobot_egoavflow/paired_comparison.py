@@ -50,20 +50,26 @@ def paired_difference(a: Sequence[float], b: Sequence[float]) -> dict:
     return {"pairs": len(d), "mean": float(d.mean()), "se": se, "p_value": p}
 
 
+# The binary outcomes compared, each read off an episode record (None where the record predates it).
+OUTCOMES = {
+    "success": lambda r: r["success"],
+    "success_in_image": lambda r: r.get("success_in_image"),
+    "placed": lambda r: r.get("task_achieved"),
+    "grasp_failure": lambda r: r["failure"] == "grasp_failure",
+}
+
+
 def compare_methods(records_a: list[dict], records_b: list[dict]) -> dict:
-    """Paired comparison of two methods' episode records (the benchmark's ``.jsonl`` lines), matched
-    by (task, seed); episodes only one method has are left out and ``pairs`` says how many matched."""
+    """Paired comparison of two methods' (or two evaluations') episode records, the benchmark's
+    ``.jsonl`` lines, matched by (task, seed): McNemar's test per outcome of :data:`OUTCOMES` (None
+    where a record lacks it) and the R_vis difference; episodes only one side has are left out and
+    ``pairs`` says how many matched."""
     by_key = {(r["task"], r["seed"]): r for r in records_b}
     pairs = [(r, by_key[(r["task"], r["seed"])]) for r in records_a if (r["task"], r["seed"]) in by_key]
     ra, rb = [p[0] for p in pairs], [p[1] for p in pairs]
-    in_image = all("success_in_image" in r for r in ra + rb)
-    return {
-        "pairs": len(pairs),
-        "success": mcnemar_exact([r["success"] for r in ra], [r["success"] for r in rb]),
-        "success_in_image": (
-            mcnemar_exact([r["success_in_image"] for r in ra], [r["success_in_image"] for r in rb])
-            if in_image
-            else None
-        ),
-        "r_vis": paired_difference([r["r_vis_mean"] for r in ra], [r["r_vis_mean"] for r in rb]),
-    }
+    out: dict = {"pairs": len(pairs)}
+    for name, outcome in OUTCOMES.items():
+        a, b = [outcome(r) for r in ra], [outcome(r) for r in rb]
+        out[name] = None if None in a or None in b else mcnemar_exact(a, b)
+    out["r_vis"] = paired_difference([r["r_vis_mean"] for r in ra], [r["r_vis_mean"] for r in rb])
+    return out

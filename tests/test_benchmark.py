@@ -267,12 +267,17 @@ def test_quick_benchmark_writes_every_output(quick_run):
     for m, c in task["paired"].items():
         other = benchmark.read_records(out / TASK / "eval" / f"{m}.jsonl")
         assert c["pairs"] == n
-        for key in ("success", "success_in_image"):
-            assert c[key]["a_only"] == sum(mine[r["seed"]][key] and not r[key] for r in other)
-            assert c[key]["b_only"] == sum(r[key] and not mine[r["seed"]][key] for r in other)
+        for key, field in (
+            ("success", "success"),
+            ("success_in_image", "success_in_image"),
+            ("placed", "task_achieved"),
+        ):
+            assert c[key]["a_only"] == sum(mine[r["seed"]][field] and not r[field] for r in other)
+            assert c[key]["b_only"] == sum(r[field] and not mine[r["seed"]][field] for r in other)
         diff = np.mean([mine[r["seed"]]["r_vis_mean"] - r["r_vis_mean"] for r in other])
         assert c["r_vis"]["mean"] == pytest.approx(diff)
     assert results["paired_overall"] == task["paired"]  # one task: pooling changes nothing
+    assert task["paired_with_main"] is None  # the folder's own evaluation is no variant
     for s in task["methods"].values():
         lo, hi = s["success_ci95"]
         assert lo <= s["success_rate"] <= hi
@@ -458,8 +463,21 @@ def test_evaluation_variant_writes_its_own_records_and_tables(quick_run):
     assert results["variant"] == "H4_oracle"
     assert results["config"]["n_action_steps"] == 4 and results["config"]["oracle_tracking"] is True
     assert results["tasks"][TASK]["methods"]["hvi"]["episodes"] == n
+    # The variant's episodes are paired with the folder's own HVI episodes, seed by seed.
+    main_hvi = {r["seed"]: r for r in benchmark.read_records(out / TASK / "eval" / "hvi.jsonl")}
+    against = results["tasks"][TASK]["paired_with_main"]["hvi"]
+    assert against["pairs"] == n
+    grasp = [
+        (r["failure"] == "grasp_failure", main_hvi[r["seed"]]["failure"] == "grasp_failure") for r in records
+    ]
+    assert against["grasp_failure"]["a_only"] == sum(v and not m for v, m in grasp)
+    assert against["grasp_failure"]["b_only"] == sum(m and not v for v, m in grasp)
+    assert against["r_vis"]["mean"] == pytest.approx(
+        np.mean([r["r_vis_mean"] - main_hvi[r["seed"]]["r_vis_mean"] for r in records])
+    )
     md = (variant / "results.md").read_text()
     assert "evaluation variant `H4_oracle`" in md and "perfect tracking" in md and "H = 4" in md
+    assert "Variant `H4_oracle` against the folder's own evaluation" in md
     assert f"![coverage {TASK}](../../{TASK}/coverage.png)" in md and (out / TASK / "coverage.png").is_file()
     for name in ("r_vis.png", "failures.png"):
         _png_ok(variant / name)
