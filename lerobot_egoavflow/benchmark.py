@@ -1175,11 +1175,13 @@ def plot_r_vis(results: dict, path: Path) -> None:
         )
     ax.set_xticks(np.arange(len(tasks)))
     ax.set_xticklabels([TASK_LABELS[t] for t in tasks])
-    ax.set_ylim(0, 1)
+    # R_vis is at most 1: the band above it holds the legend in one row, clear of every bar.
+    ax.set_ylim(0, 1.15)
+    ax.set_yticks(np.linspace(0, 1, 6))
     ax.set_ylabel("mean R_vis per episode")
     n = results["config"]["n_episodes"]
     ax.set_title(f"Visibility reward ({n} episodes per task and method; error bars: 1 SE)", fontsize=9)
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=8, loc="upper center", ncols=len(methods), frameon=False)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
