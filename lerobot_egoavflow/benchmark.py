@@ -768,23 +768,22 @@ def summarize_method(records: list[dict]) -> dict:
         values = [v for v in values if v is not None]
         return float(np.mean(values)) if values else None
 
+    n = len(records)
+    successes = sum(r["success"] for r in records)
+    # Placed with the object's points inside the image at every step, occlusion ignored (None for
+    # records written before this was logged).
+    in_image = (
+        sum(r["success_in_image"] for r in records)
+        if records and all("success_in_image" in r for r in records)
+        else None
+    )
     out = {
-        "episodes": len(records),
-        "successes": sum(r["success"] for r in records),
-        "success_rate": (sum(r["success"] for r in records) / len(records)) if records else None,
-        "success_ci95": wilson_interval(sum(r["success"] for r in records), len(records)),
-        # Placed with the object's points inside the image at every step, occlusion ignored (None for
-        # records written before this was logged).
-        "successes_in_image": (
-            sum(r["success_in_image"] for r in records)
-            if records and all("success_in_image" in r for r in records)
-            else None
-        ),
-        "success_in_image_ci95": (
-            wilson_interval(sum(r["success_in_image"] for r in records), len(records))
-            if records and all("success_in_image" in r for r in records)
-            else None
-        ),
+        "episodes": n,
+        "successes": successes,
+        "success_rate": successes / n if n else None,
+        "success_ci95": wilson_interval(successes, n),
+        "successes_in_image": in_image,
+        "success_in_image_ci95": None if in_image is None else wilson_interval(in_image, n),
         "r_vis_mean": r_vis,
         "r_vis_se": r_vis_se,
         "min_visible_fraction_mean": mean_of([r["min_visible_fraction"] for r in records]),
