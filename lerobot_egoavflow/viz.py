@@ -26,6 +26,7 @@ frame, which the benchmark gives the SVDD reward as M^e.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -529,17 +530,62 @@ def record_episode(
     return VizResult(out_rrd, png if shown is not None else None, record, shown)
 
 
+@dataclass
+class EpisodeSetup:
+    """What ``egoavflow-viz`` runs: the policy and the env settings of the episode it records."""
+
+    policy_path: Path
+    episode_length: int
+    wx_start_pose: list | None  # the WidowX's start gripper pose (None: the env's home)
+
+
+def results_episode_setup(results: Path, task: str, episode_length: int | None = None) -> EpisodeSetup:
+    """The episode of an ``egoavflow-benchmark`` folder's evaluation: its policy for ``task``, its
+    episode length and the WidowX start pose it evaluated from (``<task>/state.json``), so that a seed
+    recorded here is the folder's episode of that seed."""
+    task_dir = results / task
+    policy_path = task_dir / "train" / "checkpoints" / "last" / "pretrained_model"
+    config_path, state_path = results / "config.json", task_dir / "state.json"
+    for path in (config_path, state_path):
+        if not path.is_file():
+            raise ValueError(
+                f"egoavflow-viz: {path} is missing: {results} is not a benchmark folder with {task}"
+            )
+    config = json.loads(config_path.read_text())
+    state = json.loads(state_path.read_text())
+    if config.get("start_pose", "demonstrations") == "home":
+        start = None
+    elif "start_pose" in state:
+        start = state["start_pose"]["gripper_pose"]
+    else:
+        raise ValueError(
+            f"egoavflow-viz: {state_path}: no 'start_pose' (the benchmark's evaluation of {task} has not run)"
+        )
+    length = episode_length if episode_length is not None else int(config["episode_length"])
+    return EpisodeSetup(policy_path, length, start)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="egoavflow-viz", description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--policy-path", type=Path, help="a pretrained_model folder (lerobot-train checkpoint)")
-    src.add_argument("--results", type=Path, help="an egoavflow-benchmark folder: use its policy for --task")
+    src.add_argument(
+        "--results",
+        type=Path,
+        help="an egoavflow-benchmark folder: its policy for --task, its episode length and WidowX start "
+        "pose (the folder's episode of --seed)",
+    )
     p.add_argument("--task", default="spray", choices=["spray", "doll", "toilet_paper", "towel"])
     p.add_argument(
         "--method", default="egoavflow", choices=["egoavflow", "hvi"], help="view sampling: svdd / prior"
     )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--episode-length", type=int, default=80)
+    p.add_argument(
+        "--episode-length",
+        type=int,
+        default=None,
+        help="control steps (default: the --results folder's, else 80)",
+    )
     p.add_argument("--out", type=Path, default=Path("outputs/viz/episode.rrd"), help="the rerun recording")
     p.add_argument("--png", type=Path, default=None, help="also write a snapshot of one replan here")
     p.add_argument("--replan", type=int, default=1, help="which replan the PNG shows (0 = the first)")
@@ -547,24 +593,44 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-images", action="store_true", help="do not render the camera images into the recording"
     )
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: OMP_NUM_THREADS, else 1, as egoavflow-benchmark's evaluation)",
+    )
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from lerobot_egoavflow.benchmark import PolicyRunner
+    import torch
+
+    from lerobot_egoavflow.benchmark import PolicyRunner, evaluation_threads
     from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
 
-    policy_path = args.policy_path
-    if args.results is not None:
-        policy_path = args.results / args.task / "train" / "checkpoints" / "last" / "pretrained_model"
-    if not (policy_path / "config.json").is_file():
+    try:
+        torch.set_num_threads(evaluation_threads(args.threads))
+        if args.results is not None:
+            setup = results_episode_setup(args.results, args.task, args.episode_length)
+        else:
+            setup = EpisodeSetup(args.policy_path, args.episode_length or 80, None)
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return 2
+    if not (setup.policy_path / "config.json").is_file():
         print(
-            f"egoavflow-viz: {policy_path} is not a pretrained_model folder (no config.json)", file=sys.stderr
+            f"egoavflow-viz: {setup.policy_path} is not a pretrained_model folder (no config.json)",
+            file=sys.stderr,
         )
         return 2
-    env = EgoAVFlowEnv(args.task, pixels=not args.no_images, episode_length=args.episode_length)
-    runner = PolicyRunner(policy_path, env, device=args.device)
+    env = EgoAVFlowEnv(
+        args.task,
+        pixels=not args.no_images,
+        episode_length=setup.episode_length,
+        wx_start_pose=setup.wx_start_pose,
+    )
+    runner = PolicyRunner(setup.policy_path, env, device=args.device)
     result = record_episode(runner, args.out, args.seed, args.method, png=args.png, replan_index=args.replan)
     rec = result.record
     print(
@@ -582,6 +648,7 @@ if __name__ == "__main__":
 
 __all__ = [
     "EpisodeRecorder",
+    "EpisodeSetup",
     "VizResult",
     "frustum_segments",
     "geom_mesh",
@@ -590,6 +657,7 @@ __all__ = [
     "planned_visibility",
     "plot_replan",
     "record_episode",
+    "results_episode_setup",
     "reward_colours",
     "static_scene_mesh",
     "world_mesh",

@@ -482,3 +482,35 @@ def test_evaluation_variant_writes_its_own_records_and_tables(quick_run):
     for name in ("r_vis.png", "failures.png"):
         _png_ok(variant / name)
     assert json.loads((out / "results.json").read_text())["variant"] is None
+
+
+def test_viz_of_a_results_folder_replays_the_folders_episode(quick_run, tmp_path, capsys):
+    """``egoavflow-viz --results`` runs the folder's episode of a seed: its policy, episode length
+    and WidowX start pose, so the recording shows what the benchmark scored."""
+    from lerobot_egoavflow import viz
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+
+    stored = benchmark.read_records(quick_run / TASK / "eval" / "egoavflow.jsonl")[0]
+    state = json.loads((quick_run / TASK / "state.json").read_text())
+    setup = viz.results_episode_setup(quick_run, TASK)
+    assert setup.wx_start_pose is not None and setup.wx_start_pose == state["start_pose"]["gripper_pose"]
+    assert setup.episode_length == benchmark.quick_config().episode_length
+    assert viz.results_episode_setup(quick_run, TASK, episode_length=5).episode_length == 5
+
+    env = EgoAVFlowEnv(
+        TASK, pixels=False, episode_length=setup.episode_length, wx_start_pose=setup.wx_start_pose
+    )
+    runner = benchmark.PolicyRunner(setup.policy_path, env)
+    replayed = viz.record_episode(runner, tmp_path / "episode.rrd", stored["seed"], "egoavflow").record
+    replayed = json.loads(json.dumps(replayed, default=benchmark._json_default))
+    replayed.pop("wall_s"), stored.pop("wall_s")
+    assert replayed == stored
+
+    out = str(tmp_path / "x.rrd")
+    argv = ["--results", str(quick_run), "--task", TASK, "--seed", str(stored["seed"]), "--no-images"]
+    assert viz.main([*argv, "--out", out]) == 0
+    assert f"mean R_vis {stored['r_vis_mean']:.3f}" in capsys.readouterr().out
+    assert viz.main(["--results", str(quick_run), "--task", "doll", "--out", out]) == 2
+    assert f"{quick_run / 'doll' / 'state.json'} is missing" in capsys.readouterr().err
+    assert viz.main(["--results", str(tmp_path), "--out", out]) == 2
+    assert f"{tmp_path / 'config.json'} is missing" in capsys.readouterr().err
