@@ -505,6 +505,12 @@ def test_viz_of_a_results_folder_replays_the_folders_episode(quick_run, tmp_path
     replayed = json.loads(json.dumps(replayed, default=benchmark._json_default))
     replayed.pop("wall_s"), stored.pop("wall_s")
     assert replayed == stored
+    # A seed's episode is its own, whatever the runner ran before (the policy's IK restarts included).
+    again = json.loads(
+        json.dumps(runner.run_episode(stored["seed"], "egoavflow"), default=benchmark._json_default)
+    )
+    again.pop("wall_s")
+    assert again == stored
 
     out = str(tmp_path / "x.rrd")
     argv = ["--results", str(quick_run), "--task", TASK, "--seed", str(stored["seed"]), "--no-images"]

@@ -611,3 +611,36 @@ def test_svdd_replans_reuse_the_scene_bvh_and_warm_start_ik(dataset_root):
     assert len(starts) == 2
     for q_init, q_first in zip(starts, first_solutions, strict=True):
         np.testing.assert_array_equal(q_init, q_first)
+
+
+def test_svdd_plans_do_not_depend_on_the_episodes_before(dataset_root):
+    """After ``reset()`` a replan is a function of its inputs and generator: the robot mesh's IK
+    restarts do not carry a random stream over from earlier episodes."""
+    pytest.importorskip("lerobot_egoavflow.visibility_reward")
+    import trimesh
+
+    policy, pre, _, dataset = dataset_policy(
+        dataset_root, num_candidates=3, num_inference_steps=2, prediction_type="epsilon"
+    )
+    policy.eval()
+    policy.set_scene_mesh(trimesh.creation.box([0.4, 0.4, 0.02]))
+    batch = pre(torch.utils.data.default_collate([dataset[i] for i in (5, 60)]))
+    other = pre(torch.utils.data.default_collate([dataset[i] for i in (20, 90)]))
+
+    def plan_of(b, seed=0):
+        policy.predict_action_chunk(dict(b), generator=torch.Generator().manual_seed(seed))
+        # The arm's IK solutions along the plan (the robot mesh the reward casts against), then the
+        # candidates' rewards at every denoising step.
+        return [q.copy() for _, q in policy._ik_warm_start], policy.last_plan.candidate_rewards.clone()
+
+    policy.reset()
+    first_q, first_rewards = plan_of(batch)
+    for seed in (1, 2):  # another episode in between
+        policy.reset()
+        plan_of(other, seed)
+        plan_of(other, seed + 10)
+    policy.reset()
+    again_q, again_rewards = plan_of(batch)
+    for q, q_first in zip(again_q, first_q, strict=True):
+        np.testing.assert_array_equal(q, q_first)
+    torch.testing.assert_close(again_rewards, first_rewards, rtol=0, atol=0)

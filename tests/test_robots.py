@@ -118,6 +118,20 @@ def test_ik_round_trip_1000_random_reachable_poses(kin):
     assert np.all((pos_err[~ok] > 1e-3) | (rot_err[~ok] > 1e-2))
 
 
+def test_ik_restarts_draw_from_the_generator_given():
+    """Without a generator the restarts continue the instance's stream (a second call differs); with
+    one seeded like the instance, a solve repeats the instance's first exactly."""
+    kin = RobotKinematics(WIDOWX_250S)
+    _, T_goal = kin.reachable_random_poses(30, np.random.default_rng(4))
+    first = kin.inverse(T_goal)  # no warm start: every round restarts at random
+    second = kin.inverse(T_goal)
+    assert not np.array_equal(first.q, second.q)  # the restarts matter for these goals
+    for _ in range(2):
+        repeat = kin.inverse(T_goal, rng=np.random.default_rng(kin.ik_config.seed))
+        np.testing.assert_array_equal(repeat.q, first.q)
+        np.testing.assert_array_equal(repeat.converged, first.converged)
+
+
 def test_ik_warm_start_follows_a_trajectory(kin):
     """In a control loop the previous solution seeds the next: solutions stay on the same branch."""
     rng = np.random.default_rng(5)

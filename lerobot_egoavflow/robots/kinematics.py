@@ -279,6 +279,7 @@ class RobotKinematics:
         T_base_tool_b44: np.ndarray,
         q_init_bd: np.ndarray | None = None,
         link: str | None = None,
+        rng: np.random.Generator | None = None,
     ) -> IKResult:
         """Joint configurations reaching ``T_base_tool_b44`` (B, 4, 4), the pose of ``link`` (default tool).
 
@@ -287,7 +288,11 @@ class RobotKinematics:
         unsolved. Results are checked by FK here, not taken from the solver's bookkeeping:
         ``converged`` is True only within the tolerances, and among converged restarts the one
         closest to the start wins, so consecutive solutions stay smooth.
+
+        The restarts draw from ``rng``, default this instance's stream, which every call advances: pass
+        a fresh generator where a result must depend on the call's inputs alone.
         """
+        rng = self._rng if rng is None else rng
         link = link or self.config.tool_link
         T_goal = np.asarray(T_base_tool_b44, dtype=np.float64)
         if T_goal.ndim == 2:
@@ -332,7 +337,7 @@ class RobotKinematics:
                 break
             n_random = 0 if warm_alone and round_idx == 0 else self.ik_config.num_retries
             q, converged, pos_err, rot_err, round_score = self._solve_round(
-                link, T_goal[todo], result.q[todo], q_start[todo], n_random
+                link, T_goal[todo], result.q[todo], q_start[todo], n_random, rng
             )
             better = round_score < score[todo]
             idx = todo[better]
@@ -343,7 +348,13 @@ class RobotKinematics:
         return result
 
     def _solve_round(
-        self, link: str, T_goal: np.ndarray, q_seed: np.ndarray, q_start: np.ndarray, n_random: int
+        self,
+        link: str,
+        T_goal: np.ndarray,
+        q_seed: np.ndarray,
+        q_start: np.ndarray,
+        n_random: int,
+        rng: np.random.Generator,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """One batched solve from ``q_seed`` (best so far) plus ``n_random`` fresh random restarts.
 
@@ -355,7 +366,7 @@ class RobotKinematics:
         lower, upper = self.config.lower[columns], self.config.upper[columns]
         seeds_brd = np.empty((B, R + 1, len(columns)))
         seeds_brd[:, 0] = q_seed[:, columns]
-        seeds_brd[:, 1:] = self._rng.uniform(lower, upper, size=(B, R, len(columns)))
+        seeds_brd[:, 1:] = rng.uniform(lower, upper, size=(B, R, len(columns)))
         solver.initial_config = torch.as_tensor(seeds_brd, dtype=self.dtype, device=self.device)
         goal = pk.Transform3d(matrix=torch.as_tensor(T_goal, dtype=self.dtype, device=self.device))
         with torch.no_grad(), torch_threads(self.num_threads):

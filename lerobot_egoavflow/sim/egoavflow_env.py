@@ -151,11 +151,9 @@ class ArmIK:
         ):
             return local.q[0], True, float(local.position_error[0])
         key = np.round(np.concatenate([np.asarray(T_base_link)[:3].ravel(), q_prev]), 6)
-        # RobotKinematics draws its restarts from `_rng`; seed it from the inputs.
-        self.full._rng = np.random.default_rng(
-            int.from_bytes(hashlib.sha256(key.tobytes()).digest()[:8], "little")
-        )
-        full = self.full.inverse(T_base_link[None], q_prev[None])
+        # Restarts seeded from the inputs: the solve is a function of the goal and the previous q.
+        rng = np.random.default_rng(int.from_bytes(hashlib.sha256(key.tobytes()).digest()[:8], "little"))
+        full = self.full.inverse(T_base_link[None], q_prev[None], rng=rng)
         if full.converged[0]:
             return full.q[0], True, float(full.position_error[0])
         cfg = self.full.ik_config

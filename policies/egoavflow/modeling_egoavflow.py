@@ -467,7 +467,10 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             previous_pos_t3, previous_q_td = warm
             gap = np.linalg.norm(T_base_tool[:, None, :3, 3] - previous_pos_t3[None], axis=-1)
             q_init = previous_q_td[np.argmin(gap, axis=1)]
-        ik = self._kinematics.inverse(T_base_tool, q_init_bd=q_init)
+        # Restarts from the configured seed at every replan, so a plan's robot mesh (and with it its
+        # reward) depends on the replan's inputs, not on the episodes run before it.
+        rng = np.random.default_rng(self._kinematics.ik_config.seed)
+        ik = self._kinematics.inverse(T_base_tool, q_init_bd=q_init, rng=rng)
         self._ik_warm_start[index] = (T_base_tool[:, :3, 3], ik.q)
         fingers = robot.finger_position(command) if robot.gripper_range is not None else None
         return self._kinematics.posed_vertices(ik.q, T_marker_base, fingers), self._kinematics.faces
