@@ -433,13 +433,23 @@ def plot_replan(env, policy, snapshot: dict, path: Path, horizon_step: int | Non
             policy, plan, scene_marker, plan.candidates[k, 0].double().numpy()
         )  # (M, T, N)
         best, worst = int(np.argmax(rewards)), int(np.argmin(rewards))
-        for label, mi, ls in (("B (best)", best, "-"), ("A (worst)", worst, ":")):
+        n_points = vis.shape[-1]
+        summary = []
+        # B's label above its camera, A's below (the two are often a few centimetres apart); their
+        # rewards in a caption, since mplot3d draws the lines over any text placed in the scene.
+        lines = (("B", "best", best, "-", 0.03, "bottom"), ("A", "worst", worst, ":", -0.03, "top"))
+        for label, which, mi, ls, dz, va in lines:
             c = T_cand[mi, j, :3, 3]
             segs = _los_segments(c, w["flow_tn3"][j])
             colors = [green if v else red for v in vis[mi, j]]
             box.segments(ax, segs, colors=colors, linewidths=1.3, linestyles=ls)
             if box.inside(c):
-                ax.text(*c, f" {label}", fontsize=8)
+                ax.text(c[0], c[1], c[2] + dz, label, fontsize=9, fontweight="bold", va=va)
+            summary.append(
+                f"{label} ({'solid' if ls == '-' else 'dotted'}): the {which} candidate, reward "
+                f"{rewards[mi]:.2f}, {int(vis[mi, j].sum())} of {n_points} predicted points visible"
+            )
+        fig.text(0.5, 0.06, ";   ".join(summary), ha="center", fontsize=9)
         info.update(
             denoising_step=k,
             best_reward=float(rewards[best]),
