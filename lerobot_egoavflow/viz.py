@@ -39,6 +39,7 @@ from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.pose_vector import camera_pose9_to_transform
 from lerobot_egoavflow.geometry.se3 import transform_points
 
+DEFAULT_EPISODE_LENGTH = 80  # control steps, as egoavflow-benchmark and the env config
 GREEN = (60, 200, 70)
 RED = (230, 50, 40)
 GOLD = (250, 200, 40)
@@ -571,8 +572,9 @@ def results_episode_setup(results: Path, task: str, episode_length: int | None =
         raise ValueError(
             f"egoavflow-viz: {state_path}: no 'start_pose' (the benchmark's evaluation of {task} has not run)"
         )
-    length = episode_length if episode_length is not None else int(config["episode_length"])
-    return EpisodeSetup(policy_path, length, start)
+    if episode_length is None:
+        episode_length = int(config.get("episode_length", DEFAULT_EPISODE_LENGTH))
+    return EpisodeSetup(policy_path, episode_length, start)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -624,7 +626,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.results is not None:
             setup = results_episode_setup(args.results, args.task, args.episode_length)
         else:
-            setup = EpisodeSetup(args.policy_path, args.episode_length or 80, None)
+            length = DEFAULT_EPISODE_LENGTH if args.episode_length is None else args.episode_length
+            setup = EpisodeSetup(args.policy_path, length, None)
     except ValueError as e:
         print(e, file=sys.stderr)
         return 2
