@@ -501,16 +501,16 @@ def test_viz_of_a_results_folder_replays_the_folders_episode(quick_run, tmp_path
         TASK, pixels=False, episode_length=setup.episode_length, wx_start_pose=setup.wx_start_pose
     )
     runner = benchmark.PolicyRunner(setup.policy_path, env)
+
+    def as_stored(record):  # the JSON line's content, wall time aside
+        record = json.loads(json.dumps(record, default=benchmark._json_default))
+        record.pop("wall_s")
+        return record
+
     replayed = viz.record_episode(runner, tmp_path / "episode.rrd", stored["seed"], "egoavflow").record
-    replayed = json.loads(json.dumps(replayed, default=benchmark._json_default))
-    replayed.pop("wall_s"), stored.pop("wall_s")
-    assert replayed == stored
+    assert as_stored(replayed) == as_stored(stored)
     # A seed's episode is its own, whatever the runner ran before (the policy's IK restarts included).
-    again = json.loads(
-        json.dumps(runner.run_episode(stored["seed"], "egoavflow"), default=benchmark._json_default)
-    )
-    again.pop("wall_s")
-    assert again == stored
+    assert as_stored(runner.run_episode(stored["seed"], "egoavflow")) == as_stored(stored)
 
     out = str(tmp_path / "x.rrd")
     argv = ["--results", str(quick_run), "--task", TASK, "--seed", str(stored["seed"]), "--no-images"]

@@ -582,16 +582,22 @@ def test_cached_condition_denoiser_matches_the_plain_network():
         )
 
 
-def test_svdd_replans_reuse_the_scene_bvh_and_warm_start_ik(dataset_root):
+def svdd_policy_over_a_board(dataset_root):
+    """A tiny SVDD policy (3 candidates, 2 denoising steps) whose scene mesh is a 40 cm board."""
     pytest.importorskip("lerobot_egoavflow.visibility_reward")
     import trimesh
 
-    # epsilon: an untrained x0 network plans one constant pose, a degenerate plan for this check
+    # epsilon: an untrained x0 network plans one constant pose, a degenerate plan for these checks
     policy, pre, _, dataset = dataset_policy(
         dataset_root, num_candidates=3, num_inference_steps=2, prediction_type="epsilon"
     )
     policy.eval()
     policy.set_scene_mesh(trimesh.creation.box([0.4, 0.4, 0.02]))
+    return policy, pre, dataset
+
+
+def test_svdd_replans_reuse_the_scene_bvh_and_warm_start_ik(dataset_root):
+    policy, pre, dataset = svdd_policy_over_a_board(dataset_root)
     batch = pre(torch.utils.data.default_collate([dataset[i] for i in (5, 60)]))
     policy.predict_action_chunk(dict(batch), generator=torch.Generator().manual_seed(0))
     scenes = [reward._scene for reward in policy._view_rewards]
@@ -616,14 +622,7 @@ def test_svdd_replans_reuse_the_scene_bvh_and_warm_start_ik(dataset_root):
 def test_svdd_plans_do_not_depend_on_the_episodes_before(dataset_root):
     """After ``reset()`` a replan is a function of its inputs and generator: the robot mesh's IK
     restarts do not carry a random stream over from earlier episodes."""
-    pytest.importorskip("lerobot_egoavflow.visibility_reward")
-    import trimesh
-
-    policy, pre, _, dataset = dataset_policy(
-        dataset_root, num_candidates=3, num_inference_steps=2, prediction_type="epsilon"
-    )
-    policy.eval()
-    policy.set_scene_mesh(trimesh.creation.box([0.4, 0.4, 0.02]))
+    policy, pre, dataset = svdd_policy_over_a_board(dataset_root)
     batch = pre(torch.utils.data.default_collate([dataset[i] for i in (5, 60)]))
     other = pre(torch.utils.data.default_collate([dataset[i] for i in (20, 90)]))
 
