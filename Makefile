@@ -44,7 +44,7 @@ ffmpeg:
 	fi
 
 demo: venv
-	"$(PY)" -m lerobot_egoavflow.demo
+	"$(PY)" -m lerobot_egoavflow.experiments.demo
 
 test: venv
 	@"$(PY)" -m pytest -q -p no:cacheprovider tests; rc=$$?; \

@@ -40,7 +40,8 @@ STAGES = {
 
 
 def run(raw: Path, out: Path, workers: int, vcodec: str, depth: bool, one_thread: bool) -> dict:
-    from lerobot_egoavflow.conversion.convert import ConversionOptions, convert_raw_dir
+    from lerobot_egoavflow.conversion.convert import ConversionOptions
+    from lerobot_egoavflow.conversion.dataset_writer import convert_raw_dir
 
     usage0 = _cpu_seconds()
     start = time.perf_counter()
@@ -125,7 +126,8 @@ def main() -> None:
     import cv2
     import datasets
     import torch
-    from lerobot_egoavflow.conversion.synthetic import write_synthetic_raw
+
+    from lerobot_egoavflow.sim.synthetic_recording import write_synthetic_raw
 
     datasets.disable_progress_bars()
     with tempfile.TemporaryDirectory() as tmp:

@@ -32,8 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_reward import make_problem
 
 from lerobot_egoavflow.geometry import D435_COLOR
-from lerobot_egoavflow.svdd_sampler import ddim_sample, svdd_sample
-from lerobot_egoavflow.visibility_reward import RewardConfig, VisibilityReward
+from lerobot_egoavflow.planning.svdd_sampler import ddim_sample, svdd_sample
+from lerobot_egoavflow.planning.visibility_reward import RewardConfig, VisibilityReward
 
 PRESETS = {"small": (64, 4, 4), "default": (512, 12, 16)}
 

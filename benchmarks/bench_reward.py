@@ -23,16 +23,16 @@ import numpy as np
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-import lerobot_egoavflow.visibility_reward as visibility_reward
+import lerobot_egoavflow.planning.visibility_reward as visibility_reward
 from lerobot_egoavflow.geometry import (
     D435_COLOR,
     camera_pose9_from_transform,
     camera_pose9_to_transform,
     make_transform,
 )
-from lerobot_egoavflow.raycasting import occluded_query, segment_far_parameter
-from lerobot_egoavflow.scene_reconstruction import TSDFVolume
-from lerobot_egoavflow.visibility_reward import RewardConfig, VisibilityReward, perturb_camera_poses
+from lerobot_egoavflow.planning.raycasting import occluded_query, segment_far_parameter
+from lerobot_egoavflow.planning.scene_reconstruction import TSDFVolume
+from lerobot_egoavflow.planning.visibility_reward import RewardConfig, VisibilityReward, perturb_camera_poses
 
 # The reward call's stages: the module-level functions it runs, in order (see --stages).
 STAGES = (

@@ -114,8 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         print("error: --workers must be >= 1", file=sys.stderr)
         return 2
-    from .convert import convert_raw_dir
-    from .dataset_writer import ConversionError
+    from .dataset_writer import ConversionError, convert_raw_dir
 
     try:
         report = convert_raw_dir(

@@ -1,9 +1,9 @@
-"""Raw episode -> EgoAVFlow frames (paper section III-A), and a whole raw folder -> LeRobotDataset.
+"""Raw episode -> EgoAVFlow frames (paper section III-A).
 
 :func:`convert_episode` is pure and per-episode (read, detect the board, align SLAM to the marker frame,
 hand -> gripper, tracks -> 3D flow); it writes nothing, so a sharded pipeline (datatrove) can run it
-per shard. :func:`convert_raw_dir` runs it over a raw folder and writes the dataset through
-:mod:`lerobot_egoavflow.conversion.dataset_writer`.
+per shard. :func:`lerobot_egoavflow.conversion.dataset_writer.convert_raw_dir` runs it over a raw
+folder and writes the dataset.
 
 Every quantity is in the marker frame. The action of frame ``t`` is ``[p_{t+1}, v_{t+1}]``; at the last
 frame of an episode it holds (repeats) the last state and camera pose.
@@ -12,7 +12,7 @@ frame of an episode it holds (repeats) the last state and camera pose.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -255,48 +255,4 @@ def convert_episode(
         rgb=raw.rgb if opts.keep_rgb else None,
         depth_m=raw.depth_m() if opts.keep_depth else None,
         timings_s=timings,
-    )
-
-
-def convert_raw_dir(
-    raw_dir: str | Path,
-    repo_id: str,
-    root: str | Path | None = None,
-    options: ConversionOptions | None = None,
-    video: bool = True,
-    depth: bool = False,
-    workers: int = 1,
-    resume: bool = False,
-    push_to_hub: bool = False,
-    private: bool | None = None,
-    progress: bool = True,
-    log: Callable[[str], None] | None = None,
-    vcodec: str = "libsvtav1",
-    crf: int | None = None,
-    encoder_threads: int | None = None,
-    prefetch: bool = True,
-):
-    """Convert every episode of ``raw_dir`` into the LeRobotDataset ``repo_id`` at ``root``.
-
-    Bad episodes are reported (one line each, through ``log``) and skipped; the dataset appears at
-    ``root`` only once complete (see :mod:`lerobot_egoavflow.conversion.dataset_writer`). With one
-    worker and ``prefetch``, episode k+1 is converted while episode k is encoded (two episodes in
-    memory). Returns a :class:`~lerobot_egoavflow.conversion.dataset_writer.ConversionReport`.
-    """
-    from .dataset_writer import WriterOptions, write_dataset
-
-    writer = WriterOptions(video=video, depth=depth, vcodec=vcodec, crf=crf, encoder_threads=encoder_threads)
-    return write_dataset(
-        raw_dir,
-        repo_id,
-        root,
-        options or ConversionOptions(),
-        writer,
-        workers=workers,
-        resume=resume,
-        push_to_hub=push_to_hub,
-        private=private,
-        progress=progress,
-        log=log,
-        prefetch=prefetch,
     )

@@ -656,3 +656,45 @@ def _move_into_place(merged: Path, root: Path) -> None:
     os.replace(merged, root)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def convert_raw_dir(
+    raw_dir: str | Path,
+    repo_id: str,
+    root: str | Path | None = None,
+    options: ConversionOptions | None = None,
+    video: bool = True,
+    depth: bool = False,
+    workers: int = 1,
+    resume: bool = False,
+    push_to_hub: bool = False,
+    private: bool | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+    vcodec: str = "libsvtav1",
+    crf: int | None = None,
+    encoder_threads: int | None = None,
+    prefetch: bool = True,
+):
+    """Convert every episode of ``raw_dir`` into the LeRobotDataset ``repo_id`` at ``root``.
+
+    Bad episodes are reported (one line each, through ``log``) and skipped; the dataset appears at
+    ``root`` only once complete (see :func:`write_dataset`). With one
+    worker and ``prefetch``, episode k+1 is converted while episode k is encoded (two episodes in
+    memory). Returns a :class:`ConversionReport`.
+    """
+    writer = WriterOptions(video=video, depth=depth, vcodec=vcodec, crf=crf, encoder_threads=encoder_threads)
+    return write_dataset(
+        raw_dir,
+        repo_id,
+        root,
+        options or ConversionOptions(),
+        writer,
+        workers=workers,
+        resume=resume,
+        push_to_hub=push_to_hub,
+        private=private,
+        progress=progress,
+        log=log,
+        prefetch=prefetch,
+    )

@@ -19,10 +19,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from lerobot_egoavflow.board import BoardSpec
 from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform, rotation_angle
-
-from .raw_format import BoardSpec
 
 
 @dataclass

@@ -11,15 +11,15 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from lerobot_egoavflow import benchmark
-from lerobot_egoavflow.benchmark import (
+from lerobot_egoavflow.experiments import benchmark
+from lerobot_egoavflow.experiments.benchmark import (
     FAILURE_CATEGORIES,
     METHODS,
     mean_and_se,
     success_ratio,
     summarize_method,
 )
-from lerobot_egoavflow.coverage import (
+from lerobot_egoavflow.experiments.coverage import (
     CoverageConfig,
     CoverageResult,
     best_view_curves,
@@ -178,7 +178,7 @@ def test_threads_line_says_which_evaluations_did_not_log_their_threads():
 
 def test_folders_made_before_pi_vs_output_was_a_setting_resume_as_x0(tmp_path):
     """A saved ``view_prediction_type`` of None (or none at all) meant the policy's x0 then."""
-    from lerobot_egoavflow.benchmark import BenchmarkConfig, check_config
+    from lerobot_egoavflow.experiments.benchmark import BenchmarkConfig, check_config
 
     saved = BenchmarkConfig(tasks=(TASK,)).to_dict()
     for legacy in (
@@ -401,7 +401,7 @@ def test_quick_benchmark_resumes_and_refuses_other_settings(quick_run):
 
 
 def test_evaluation_threads_default_to_the_stages_setting(monkeypatch):
-    from lerobot_egoavflow.benchmark import evaluation_threads
+    from lerobot_egoavflow.experiments.benchmark import evaluation_threads
 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert evaluation_threads(None) == 1 and evaluation_threads(2) == 2
@@ -487,7 +487,7 @@ def test_evaluation_variant_writes_its_own_records_and_tables(quick_run):
 def test_viz_of_a_results_folder_replays_the_folders_episode(quick_run, tmp_path, capsys):
     """``egoavflow-viz --results`` runs the folder's episode of a seed: its policy, episode length
     and WidowX start pose, so the recording shows what the benchmark scored."""
-    from lerobot_egoavflow import viz
+    from lerobot_egoavflow.experiments import viz
     from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
 
     stored = benchmark.read_records(quick_run / TASK / "eval" / "egoavflow.jsonl")[0]

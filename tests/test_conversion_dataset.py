@@ -1,7 +1,7 @@
 """Acceptance on synthetic ground truth, and the written LeRobotDataset (shapes, values, viz, hub call).
 
 Synthetic 640x480 episodes with the board drawn into the frames, noisy depth, HaMeR depth errors and a
-non-metric SLAM trajectory in its own world frame (see ``lerobot_egoavflow.conversion.synthetic``).
+non-metric SLAM trajectory in its own world frame (see ``lerobot_egoavflow.sim.synthetic_recording``).
 """
 
 from __future__ import annotations
@@ -16,14 +16,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from lerobot_egoavflow.conversion.convert import convert_raw_dir
+from lerobot_egoavflow.conversion.dataset_writer import convert_raw_dir
 from lerobot_egoavflow.conversion.quality import REPORT_FILE
 from lerobot_egoavflow.conversion.raw_format import read_raw_episode
-from lerobot_egoavflow.conversion.synthetic import SyntheticConfig, write_synthetic_raw
 
 from lerobot_egoavflow import features as feat
 from lerobot_egoavflow.geometry.pose_vector import camera_pose9_to_transform
 from lerobot_egoavflow.geometry.se3 import rotation_angle
+from lerobot_egoavflow.sim.synthetic_recording import SyntheticConfig, write_synthetic_raw
 
 N_EPISODES, N_FRAMES = 3, 45
 REPO_ID = "test/egoavflow_synthetic"

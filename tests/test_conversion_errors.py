@@ -13,12 +13,13 @@ import pytest
 import torch
 from lerobot_egoavflow.conversion import dataset_writer
 from lerobot_egoavflow.conversion.cli import main
-from lerobot_egoavflow.conversion.convert import convert_episode, convert_raw_dir
+from lerobot_egoavflow.conversion.convert import convert_episode
+from lerobot_egoavflow.conversion.dataset_writer import convert_raw_dir
 from lerobot_egoavflow.conversion.quality import REPORT_FILE
 from lerobot_egoavflow.conversion.raw_format import BoardSpec, RawFormatError, read_raw_episode
-from lerobot_egoavflow.conversion.synthetic import SyntheticConfig, write_synthetic_raw
 
 from lerobot_egoavflow import features as feat
+from lerobot_egoavflow.sim.synthetic_recording import SyntheticConfig, write_synthetic_raw
 
 N_FRAMES = 10
 SMALL = SyntheticConfig(width=320)

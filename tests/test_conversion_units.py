@@ -30,13 +30,6 @@ from lerobot_egoavflow.conversion.raw_format import (
     write_board,
     write_raw_episode,
 )
-from lerobot_egoavflow.conversion.synthetic import (
-    SyntheticConfig,
-    draw_board,
-    hand_keypoints,
-    look_at,
-    make_synthetic_episode,
-)
 
 from lerobot_egoavflow.geometry.camera import D435_COLOR
 from lerobot_egoavflow.geometry.se3 import (
@@ -46,6 +39,13 @@ from lerobot_egoavflow.geometry.se3 import (
     rotation_angle,
     rotvec_to_matrix,
     transform_points,
+)
+from lerobot_egoavflow.sim.synthetic_recording import (
+    SyntheticConfig,
+    draw_board,
+    hand_keypoints,
+    look_at,
+    make_synthetic_episode,
 )
 
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from lerobot_egoavflow.paired_comparison import (
+from lerobot_egoavflow.experiments.paired_comparison import (
     compare_methods,
     mcnemar_exact,
     paired_difference,

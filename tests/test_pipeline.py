@@ -5,8 +5,8 @@ import json
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from lerobot_egoavflow import demo
-from lerobot_egoavflow.benchmark import demonstration_start_pose
+from lerobot_egoavflow.experiments import demo
+from lerobot_egoavflow.experiments.benchmark import demonstration_start_pose
 from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
 
 

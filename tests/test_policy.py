@@ -425,7 +425,7 @@ def _target_reward(target_m3: np.ndarray):
 
 
 def test_svdd_mode_prefers_high_reward_viewpoints_and_keeps_candidates():
-    pytest.importorskip("lerobot_egoavflow.svdd_sampler")
+    pytest.importorskip("lerobot_egoavflow.planning.svdd_sampler")
     target = np.array([0.5, 0.5, 0.5])
     gains = []
     for seed in range(3):
@@ -470,7 +470,7 @@ def test_settings_changed_on_a_policy_reach_its_ema_weights():
 
 
 def test_svdd_inpaints_the_current_camera_pose():
-    pytest.importorskip("lerobot_egoavflow.svdd_sampler")
+    pytest.importorskip("lerobot_egoavflow.planning.svdd_sampler")
     cfg = features_config(num_candidates=3)
     policy = EgoAVFlowPolicy(cfg).eval()
     policy.view_reward_builder = _target_reward(np.zeros(3))
@@ -481,8 +481,8 @@ def test_svdd_inpaints_the_current_camera_pose():
 
 
 def test_svdd_with_the_visibility_reward_and_robot_mesh(dataset_root):
-    pytest.importorskip("lerobot_egoavflow.svdd_sampler")
-    pytest.importorskip("lerobot_egoavflow.visibility_reward")
+    pytest.importorskip("lerobot_egoavflow.planning.svdd_sampler")
+    pytest.importorskip("lerobot_egoavflow.planning.visibility_reward")
     policy, pre, _, dataset = dataset_policy(dataset_root, num_candidates=4, num_inference_steps=3)
     policy.eval()
     batch = pre(torch.utils.data.default_collate([dataset[i] for i in (5, 60)]))
@@ -494,7 +494,7 @@ def test_svdd_with_the_visibility_reward_and_robot_mesh(dataset_root):
 
 
 def test_depth_observations_build_the_scene_mesh():
-    pytest.importorskip("lerobot_egoavflow.scene_reconstruction")
+    pytest.importorskip("lerobot_egoavflow.planning.scene_reconstruction")
     pytest.importorskip("skimage")
     from lerobot_egoavflow.features import DEPTH
     from lerobot_egoavflow.geometry.pose_vector import camera_pose9_from_transform
@@ -519,7 +519,7 @@ def test_depth_observations_build_the_scene_mesh():
 @pytest.mark.parametrize("mode", ["prior", "svdd"])
 def test_save_and_load_round_trip_gives_identical_actions(dataset_root, tmp_path, mode):
     if mode == "svdd":
-        pytest.importorskip("lerobot_egoavflow.svdd_sampler")
+        pytest.importorskip("lerobot_egoavflow.planning.svdd_sampler")
     policy, pre, post, dataset = dataset_policy(dataset_root, view_sampling=mode, num_candidates=3)
     torch.manual_seed(0)
     opt = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
@@ -584,7 +584,7 @@ def test_cached_condition_denoiser_matches_the_plain_network():
 
 def svdd_policy_over_a_board(dataset_root):
     """A tiny SVDD policy (3 candidates, 2 denoising steps) whose scene mesh is a 40 cm board."""
-    pytest.importorskip("lerobot_egoavflow.visibility_reward")
+    pytest.importorskip("lerobot_egoavflow.planning.visibility_reward")
     import trimesh
 
     # epsilon: an untrained x0 network plans one constant pose, a degenerate plan for these checks

@@ -6,7 +6,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from lerobot_egoavflow.geometry import D435_COLOR, make_transform
-from lerobot_egoavflow.scene_reconstruction import TSDFVolume
+from lerobot_egoavflow.planning.scene_reconstruction import TSDFVolume
 
 CAMERA = D435_COLOR.scaled(0.25)  # 160 x 120
 BOX_CENTRE, BOX_HALF = np.array([0.05, -0.02, 0.06]), np.array([0.06, 0.04, 0.06])

@@ -10,7 +10,7 @@ from diffusers import DDIMScheduler
 from scipy.stats import chi2
 
 from lerobot_egoavflow.geometry import PinholeCamera, camera_pose9_from_transform, make_transform
-from lerobot_egoavflow.svdd_sampler import (
+from lerobot_egoavflow.planning.svdd_sampler import (
     alpha_prod,
     ddim_kernel,
     ddim_sample,
@@ -18,7 +18,7 @@ from lerobot_egoavflow.svdd_sampler import (
     previous_timestep,
     svdd_sample,
 )
-from lerobot_egoavflow.visibility_reward import RewardConfig, VisibilityReward
+from lerobot_egoavflow.planning.visibility_reward import RewardConfig, VisibilityReward
 
 torch.set_num_threads(1)
 

@@ -12,8 +12,8 @@ from lerobot_egoavflow.geometry import (
     rot6d_to_matrix,
     rotvec_to_matrix,
 )
-from lerobot_egoavflow.raycasting import MeshOcclusion, StepwiseMeshOcclusion, segment_far_parameter
-from lerobot_egoavflow.visibility_reward import (
+from lerobot_egoavflow.planning.raycasting import MeshOcclusion, StepwiseMeshOcclusion, segment_far_parameter
+from lerobot_egoavflow.planning.visibility_reward import (
     _UNCLIPPED_REACH,
     RewardConfig,
     VisibilityReward,

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from lerobot.configs import FeatureType, PolicyFeature
 
+from lerobot_egoavflow.experiments.viz import frustum_segments, geom_mesh, main, reward_colours
 from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
 from lerobot_egoavflow.geometry.camera import D435_COLOR
 from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
@@ -16,7 +17,6 @@ from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
 from lerobot_egoavflow.sim.oracle import ScriptedOracle
 from lerobot_egoavflow.sim.scene import GROUP_SCENE, T_MARKER_WORLD
 from lerobot_egoavflow.sim.viewpoints import look_at_world
-from lerobot_egoavflow.viz import frustum_segments, geom_mesh, main, reward_colours, static_scene_mesh
 
 TASK = "spray"
 
@@ -58,7 +58,7 @@ def test_primitive_meshes_have_the_analytic_volumes():
 
 def test_static_scene_mesh_matches_mujoco_ray_casts(env):
     """Rays down onto the table area hit the exported mesh where MuJoCo's mj_ray hits the scene geoms."""
-    mesh = static_scene_mesh(env)  # marker frame
+    mesh = env.static_scene_mesh()  # marker frame
     m = env.scene.model
     data = mujoco.MjData(m)
     mujoco.mj_kinematics(m, data)

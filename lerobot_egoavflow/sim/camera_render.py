@@ -4,7 +4,7 @@
 geometry. Ray directions are the camera's pixel rays scaled to ``z = 1`` and rotated into the world,
 so the returned ray parameter already is the planar depth. Colour is each hit geom's colour with
 Lambertian shading; the ChArUco board's print is composited onto the pixels whose ray hits the
-board (:func:`lerobot_egoavflow.conversion.synthetic.draw_board`), so occluders stay in front of it.
+board (:func:`lerobot_egoavflow.sim.synthetic_recording.draw_board`), so occluders stay in front of it.
 """
 
 from __future__ import annotations
@@ -14,8 +14,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from lerobot_egoavflow.conversion.raw_format import BoardSpec
-from lerobot_egoavflow.conversion.synthetic import draw_board
+from lerobot_egoavflow.board import BoardSpec, draw_board
 from lerobot_egoavflow.geometry.camera import D435_COLOR, PinholeCamera
 from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
 

@@ -48,6 +48,7 @@ from typing import ClassVar
 import gymnasium as gym
 import mujoco
 import numpy as np
+import trimesh
 
 from lerobot_egoavflow.flow3d import hold_last_valid
 from lerobot_egoavflow.geometry.camera import D435_COLOR
@@ -74,6 +75,7 @@ from lerobot_egoavflow.sim.scene import (
     T_WORLD_MARKER,
     ArmHandle,
     SimScene,
+    static_scene_mesh,
 )
 from lerobot_egoavflow.sim.tasks import TASK_NAMES, Task
 from lerobot_egoavflow.sim.viewpoints import look_at_world, viewpoint_library
@@ -529,6 +531,12 @@ class EgoAVFlowEnv(gym.Env):
         return info
 
     # ------------------------------------------------------------------ privileged access (oracle)
+    def static_scene_mesh(self) -> trimesh.Trimesh:
+        """The static scene (table, board, riser, fixtures) in the marker frame: the sampler's ``M^e``
+        when the true scene stands in for a reconstruction."""
+        task = self.task_spec
+        return static_scene_mesh(task.fixtures, self.scene.config, task.T_marker_z1_base)
+
     def object_pose_world(self) -> np.ndarray:
         return self.scene.object_pose(self._obj)
 

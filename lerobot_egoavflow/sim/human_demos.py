@@ -30,7 +30,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from lerobot_egoavflow.conversion.raw_format import BoardSpec, RawEpisode
+from lerobot_egoavflow.board import BoardSpec
+from lerobot_egoavflow.conversion.raw_format import RawEpisode
 from lerobot_egoavflow.geometry.camera import D435_COLOR, PinholeCamera
 from lerobot_egoavflow.geometry.se3 import (
     invert_transform,

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 import trimesh
 
-from lerobot_egoavflow.conversion.raw_format import BoardSpec
+from lerobot_egoavflow.board import BoardSpec
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform, matrix_to_quat_xyzw
 from lerobot_egoavflow.robots.config import WIDOWX_250S, Z1_D435, RobotConfig
 

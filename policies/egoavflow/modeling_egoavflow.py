@@ -169,7 +169,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             egoavflow_normalization_stats(dataset_stats, config.min_std),
         )
         # Inference-time collaborators, replaceable for tests and other setups. None selects the
-        # paper's: VisibilityReward (IV-B) and lerobot_egoavflow.svdd_sampler.svdd_sample.
+        # paper's: VisibilityReward (IV-B) and lerobot_egoavflow.planning.svdd_sampler.svdd_sample.
         self.view_reward_builder: RewardBuilder | None = None
         self.svdd_sampler: Callable[..., Any] | None = None
         self.scene_mesh = None  # trimesh.Trimesh of the static scene, marker frame (see set_scene_mesh)
@@ -404,8 +404,8 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
     def _visibility_reward(
         self, query_points_btn3: np.ndarray, gripper_bt10: np.ndarray
     ) -> Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]:
-        """The paper's reward (``lerobot_egoavflow.visibility_reward``), one prepared per batch element."""
-        from lerobot_egoavflow.visibility_reward import RewardConfig, VisibilityReward
+        """The paper's reward (:mod:`lerobot_egoavflow.planning.visibility_reward`), one per batch element."""
+        from lerobot_egoavflow.planning.visibility_reward import RewardConfig, VisibilityReward
 
         cfg = self.config
         reward_config = RewardConfig(
@@ -481,7 +481,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             return
         if self.scene_mesh is not None or self.config.scene_mesh_path:
             return
-        from lerobot_egoavflow.scene_reconstruction import TSDFVolume
+        from lerobot_egoavflow.planning.scene_reconstruction import TSDFVolume
 
         depth = batch[DEPTH].detach().float().cpu()  # (B, 1, H, W), (B, H, W, 1) or (B, H, W)
         if depth.ndim == 4:

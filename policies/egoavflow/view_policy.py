@@ -15,8 +15,8 @@ from .diffusion_transformer import ConditionalDiffusion
 
 
 def default_svdd_sampler() -> Callable[..., Any]:
-    """``lerobot_egoavflow.svdd_sampler.svdd_sample`` (imported on first use: prior mode works without it)."""
-    from lerobot_egoavflow.svdd_sampler import svdd_sample
+    """The SVDD sampler (:mod:`lerobot_egoavflow.planning.svdd_sampler`), imported on first use."""
+    from lerobot_egoavflow.planning.svdd_sampler import svdd_sample
 
     return svdd_sample
 

@@ -19,7 +19,6 @@ visibility) is returned for comparison.
 
 from __future__ import annotations
 
-import functools
 import itertools
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from lerobot_egoavflow.board import BoardSpec, draw_board
+from lerobot_egoavflow.conversion.raw_format import RawEpisode, write_board, write_raw_episode
 from lerobot_egoavflow.geometry.camera import D435_COLOR, PinholeCamera
 from lerobot_egoavflow.geometry.se3 import (
     invert_transform,
@@ -34,8 +35,6 @@ from lerobot_egoavflow.geometry.se3 import (
     rotvec_to_matrix,
     transform_points,
 )
-
-from .raw_format import BoardSpec, RawEpisode, write_board, write_raw_episode
 
 DOWN_MARKER = np.array([0.0, 0.0, 1.0])  # gravity in the marker frame (the board's z points into the table)
 
@@ -84,60 +83,6 @@ class SyntheticGroundTruth:
 
 
 # ---------------------------------------------------------------------------------------------- drawing
-
-
-@functools.lru_cache(maxsize=16)
-def _board_image(board: BoardSpec, px_per_square: int, margin_px: int) -> np.ndarray:
-    size = (board.squares_x * px_per_square + 2 * margin_px, board.squares_y * px_per_square + 2 * margin_px)
-    return board.to_cv2().generateImage(size, marginSize=margin_px, borderBits=1)
-
-
-def draw_board(
-    rgb_hw3: np.ndarray,
-    camera: PinholeCamera,
-    T_cam_marker: np.ndarray,
-    board: BoardSpec,
-    margin_m: float | None = None,
-    black: float = 25.0,
-    white: float = 215.0,
-) -> np.ndarray:
-    """Draw the printed board (with a white paper margin) into ``rgb_hw3`` seen from ``T_cam_marker``.
-
-    ``board.generateImage`` is warped by the homography ``K [r1 r2 t]`` of the board plane, at a
-    resolution about twice the projected one so that bilinear warping does not alias. The board is
-    drawn only when its printed side faces the camera and all of it lies in front of the camera.
-    Returns a new image; occluders must be painted over it afterwards.
-    """
-    T = np.asarray(T_cam_marker, dtype=np.float64)
-    margin = board.square_length / 2 if margin_m is None else margin_m
-    w, h = board.size_m
-    corners = np.array(
-        [
-            [-margin, -margin, 0],
-            [w + margin, -margin, 0],
-            [w + margin, h + margin, 0],
-            [-margin, h + margin, 0],
-        ]
-    )
-    if np.any(transform_points(T, corners)[:, 2] < 0.02):
-        return rgb_hw3.copy()
-    cam_in_marker = invert_transform(T)[:3, 3]
-    if cam_in_marker[2] >= 0:  # the board's z points away from its printed side
-        return rgb_hw3.copy()
-    projected = camera.fx * board.square_length / max(T[2, 3], 1e-3)
-    px_per_square = int(np.clip(4 * round(0.5 * projected), 16, 200))
-    margin_px = round(margin / board.square_length * px_per_square)
-    img = _board_image(board, px_per_square, margin_px)
-    m = board.square_length / px_per_square  # metres per board-image pixel
-    # Board image pixel (centre convention) to board-plane metres, then the plane to the camera image.
-    A = np.array([[m, 0.0, (0.5 - margin_px) * m], [0.0, m, (0.5 - margin_px) * m], [0.0, 0.0, 1.0]])
-    H = camera.K @ np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]]) @ A
-    size = (camera.width, camera.height)
-    warped = cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR, borderValue=0).astype(np.float32)
-    mask = cv2.warpPerspective(np.ones_like(img, dtype=np.float32), H, size, flags=cv2.INTER_LINEAR)
-    paper = (black + (white - black) * warped / 255.0)[..., None]
-    out = rgb_hw3.astype(np.float32) * (1 - mask[..., None]) + paper * mask[..., None]
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
 def look_at(position_m3: np.ndarray, target_m3: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
@@ -516,7 +461,7 @@ def write_synthetic_raw(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m lerobot_egoavflow.conversion.synthetic --out RAW``: write synthetic raw episodes."""
+    """``python -m lerobot_egoavflow.sim.synthetic_recording --out RAW``: write synthetic raw episodes."""
     import argparse
 
     p = argparse.ArgumentParser(description="Write synthetic raw EgoAVFlow episodes with known ground truth.")

@@ -19,8 +19,6 @@ candidates' frusta coloured by reward, the chosen trajectory, the predicted flow
 sight from the best and the worst candidate at one horizon step to the predicted query points,
 coloured by the visibility the reward computes (the paper's viewpoints B and A).
 
-Also home of :func:`static_scene_mesh`, the simulation's true static scene as a mesh in the marker
-frame, which the benchmark gives the SVDD reward as M^e.
 """
 
 from __future__ import annotations
@@ -94,15 +92,6 @@ def world_mesh(model: mujoco.MjModel, data: mujoco.MjData, geoms: list[int]) -> 
     return trimesh.util.concatenate(parts) if parts else trimesh.Trimesh()
 
 
-def static_scene_mesh(env) -> trimesh.Trimesh:
-    """The env's static scene (table, board, riser, fixtures) in the marker frame: the scene module's
-    mesh of the env's task, the sampler's ``M^e``."""
-    from lerobot_egoavflow.sim import scene
-
-    task = env.task_spec
-    return scene.static_scene_mesh(task.fixtures, env.scene.config, task.T_marker_z1_base)
-
-
 # ---------------------------------------------------------------------------------------------- geometry
 def frustum_segments(T_world_cam: np.ndarray, camera: PinholeCamera, depth: float = 0.06) -> np.ndarray:
     """The 8 edges of a camera frustum of ``depth`` metres, ``(8, 2, 3)`` world points."""
@@ -154,7 +143,7 @@ def planned_visibility(
 ) -> np.ndarray:
     """r^vis (M, T, N) of camera trajectories against the predicted query points and the scene mesh
     (no robot mesh), computed by the policy's reward code (:class:`VisibilityReward`)."""
-    from lerobot_egoavflow.visibility_reward import RewardConfig, VisibilityReward
+    from lerobot_egoavflow.planning.visibility_reward import RewardConfig, VisibilityReward
 
     reward = VisibilityReward(policy.camera, RewardConfig(margin_px=policy.config.reward_margin_px))
     reward.prepare(
@@ -374,7 +363,7 @@ def plot_replan(env, policy, snapshot: dict, path: Path, horizon_step: int | Non
     w = plan_in_world(plan)
     T = w["T_world_cam_t44"].shape[0]
     j = min(policy.config.n_action_steps, T) - 1 if horizon_step is None else int(horizon_step)
-    scene_marker = static_scene_mesh(env)
+    scene_marker = env.static_scene_mesh()
     T_now = snapshot["T_world_cam"]
     true_points = env.task_spec.points_world(_object_pose(env, data))
     seen = np.asarray(snapshot["info"]["visible"], dtype=bool)
@@ -527,7 +516,7 @@ def record_episode(
     png: Path | None = None,
     replan_index: int = 1,
 ) -> VizResult:
-    """Run one episode with ``runner`` (a :class:`~lerobot_egoavflow.benchmark.PolicyRunner`), log it to
+    """Run one episode with ``runner`` (a :class:`~.benchmark.PolicyRunner`), log it to
     ``out_rrd`` and, with ``png``, draw replan number ``replan_index`` (0 = the first; clipped)."""
     out_rrd.parent.mkdir(parents=True, exist_ok=True)
     recorder = EpisodeRecorder(runner.env, runner.policy, out_rrd)
@@ -618,7 +607,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import torch
 
-    from lerobot_egoavflow.benchmark import PolicyRunner, evaluation_threads
+    from lerobot_egoavflow.experiments.benchmark import PolicyRunner, evaluation_threads
     from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
 
     try:
@@ -672,6 +661,5 @@ __all__ = [
     "record_episode",
     "results_episode_setup",
     "reward_colours",
-    "static_scene_mesh",
     "world_mesh",
 ]

@@ -20,8 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-from lerobot_egoavflow.benchmark import demonstration_start_pose
-from lerobot_egoavflow.stages import console_script, run_logged, warmup_steps
+from lerobot_egoavflow.experiments.benchmark import demonstration_start_pose
+from lerobot_egoavflow.experiments.stages import console_script, run_logged, warmup_steps
 
 REPO_ID = "egoavflow/demo"
 
@@ -48,7 +48,7 @@ def make_demonstrations(raw_dir: Path, task: str, episodes: int, seed: int) -> N
 
 def convert(raw_dir: Path, dataset_root: Path) -> None:
     """Stage 2: raw recordings to a LeRobotDataset (no video: the policy does not use it)."""
-    from lerobot_egoavflow.conversion.convert import convert_raw_dir
+    from lerobot_egoavflow.conversion.dataset_writer import convert_raw_dir
     from lerobot_egoavflow.conversion.quality import format_report
 
     report = convert_raw_dir(raw_dir, REPO_ID, dataset_root, video=False, progress=False)

@@ -10,7 +10,7 @@ robot policy pi_r on the same seeded episodes:
   seeds by :func:`lerobot_egoavflow.sim.oracle.best_fixed_view` (the policy's camera output is
   replaced; its gripper output is used as is).
 
-It also runs the coverage analysis of section V-A (:mod:`lerobot_egoavflow.coverage`) and writes
+It also runs the coverage analysis of section V-A (:mod:`lerobot_egoavflow.experiments.coverage`) and writes
 ``results.json``, ``results.md`` (Table I in the paper's style with the ratio to the second-best
 method, mean R_vis with standard errors, the failure breakdown of section V-D and the logged SVDD
 candidates), ``r_vis.png``, ``failures.png`` and ``<task>/coverage.png``.
@@ -40,9 +40,9 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_egoavflow.paired_comparison import compare_methods, wilson_interval
+from lerobot_egoavflow.experiments.paired_comparison import compare_methods, wilson_interval
+from lerobot_egoavflow.experiments.stages import console_script, run_logged, warmup_steps
 from lerobot_egoavflow.sim.tasks import TASK_NAMES
-from lerobot_egoavflow.stages import console_script, run_logged, warmup_steps
 
 SCHEMA_VERSION = 1
 METHODS = ("egoavflow", "hvi", "fixed")
@@ -257,7 +257,7 @@ def stage_dataset(task: str, task_dir: Path, raw: Path, state: TaskState) -> Pat
     root = task_dir / "dataset"
     if state.done("dataset"):
         return root
-    from lerobot_egoavflow.conversion.convert import convert_raw_dir
+    from lerobot_egoavflow.conversion.dataset_writer import convert_raw_dir
 
     t0 = time.perf_counter()
     report = convert_raw_dir(raw, f"egoavflow/sim_{task}", root, video=False, resume=True, progress=False)
@@ -352,7 +352,7 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
 
 def stage_coverage(env, task_dir: Path, config: BenchmarkConfig, state: TaskState) -> dict:
     """Section V-A on one scripted demonstration of the task: ``coverage.npz`` + ``coverage.png``."""
-    from lerobot_egoavflow.coverage import (
+    from lerobot_egoavflow.experiments.coverage import (
         CoverageConfig,
         CoverageResult,
         demonstration_coverage,
@@ -417,7 +417,6 @@ class PolicyRunner:
 
         from lerobot_egoavflow.envs.configuration_egoavflow_env import EgoAVFlowEnvConfig
         from lerobot_egoavflow.policies.egoavflow import EgoAVFlowPolicy
-        from lerobot_egoavflow.viz import static_scene_mesh
 
         policy_cfg = PreTrainedConfig.from_pretrained(policy_dir)
         policy_cfg.device = device
@@ -441,7 +440,7 @@ class PolicyRunner:
         self.env = env
         if scene_mesh:
             # The true static scene as M^e (the sim knows it; a real deployment fuses depth instead).
-            self.policy.set_scene_mesh(static_scene_mesh(env))
+            self.policy.set_scene_mesh(env.static_scene_mesh())
 
     def _batch(self, obs: dict) -> dict:
         from lerobot.envs.utils import preprocess_observation
@@ -849,7 +848,7 @@ def success_ratio(successes: dict[str, int], method: str = "egoavflow") -> float
 
 def paired_comparisons(records: dict[str, list[dict]], method: str = "egoavflow") -> dict[str, dict]:
     """``method`` against every other method on the same seeded episodes (McNemar's exact test on
-    each outcome, Wilcoxon on the per-episode R_vis; :mod:`lerobot_egoavflow.paired_comparison`)."""
+    each outcome, Wilcoxon on the per-episode R_vis; :mod:`.paired_comparison`)."""
     if method not in records:
         return {}
     return {m: compare_methods(records[method], r) for m, r in records.items() if m != method}

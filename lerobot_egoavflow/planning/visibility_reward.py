@@ -22,7 +22,7 @@ import numpy as np
 import trimesh
 
 from lerobot_egoavflow.geometry import PinholeCamera, make_transform, rotvec_to_matrix
-from lerobot_egoavflow.raycasting import (
+from lerobot_egoavflow.planning.raycasting import (
     DOP_DIRECTIONS,
     MeshOcclusion,
     StepwiseMeshOcclusion,
