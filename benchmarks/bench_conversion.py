@@ -10,6 +10,8 @@ hand and flow, LeRobot video encoding, merge) three times in the same invocation
    stage (the split is only meaningful without overlap).
 3. ``--workers 2 --threads 1 --encoder-threads 1``: two such workers on two episodes at a time,
    printed as a ratio to run 2 (scaling across episodes).
+4. ``egoavflow-convert-sharded --executor local`` (datatrove) with 1 and 2 workers, one task per
+   two episodes, each printed as a ratio to the process pool of the same worker count (runs 2 and 3).
 
 Wall-clock figures depend on what else runs on the machine, so the load average and the CPU time per
 frame are printed with them. Not a test: nothing is asserted.
@@ -65,6 +67,25 @@ def run(raw: Path, out: Path, workers: int, vcodec: str, depth: bool, one_thread
     if workers > 1:  # workers are children of the fork server: add the CPU they report
         cpu += sum(v for k, v in report.timings_s.items() if k.endswith("_cpu"))
     return {"wall": wall, "cpu": cpu, "frames": report.frames_now, "timings": report.timings_s}
+
+
+def run_sharded(raw: Path, out: Path, workers: int, vcodec: str, depth: bool) -> dict:
+    """The same conversion as datatrove tasks (``egoavflow-convert-sharded --executor local``)."""
+    from lerobot_egoavflow.conversion.convert import ConversionOptions
+    from lerobot_egoavflow.conversion.dataset_writer import WriterOptions
+    from lerobot_egoavflow.conversion.sharded import convert_sharded_local
+
+    n_episodes = sum(1 for d in raw.iterdir() if d.is_dir())
+    writer = WriterOptions(video=True, depth=depth, vcodec=vcodec, encoder_threads=1)
+    start = time.perf_counter()
+    report = convert_sharded_local(
+        raw, "bench/egoavflow", out, ConversionOptions(threads=1), writer, shards=max(1, n_episodes // 2),
+        workers=workers,
+    )  # fmt: skip
+    wall = time.perf_counter() - start
+    if not report.ok:
+        raise SystemExit(f"conversion failed: {report.failures}")
+    return {"wall": wall, "frames": report.frames_now}
 
 
 def _cpu_seconds() -> float:
@@ -169,6 +190,15 @@ def main() -> None:
             f"with it: {single['wall'] / (pair['wall'] + start_s):.2f}x)"
         )
         print(f"run 1 vs run 2: {single['wall'] / default['wall']:.2f}x")
+
+        print("\n4. datatrove local executor (egoavflow-convert-sharded), against the pool above:")
+        for workers, pool in ((1, single), (2, pair)):
+            r = run_sharded(raw, Path(tmp) / f"sharded{workers}", workers, args.vcodec, args.depth)
+            fps, pool_fps = r["frames"] / r["wall"], pool["frames"] / pool["wall"]
+            print(
+                f"  {workers} worker(s): {fps:.1f} frames/s, pool {pool_fps:.1f} frames/s: "
+                f"ratio {fps / pool_fps:.2f}x (load average {os.getloadavg()[0]:.1f})"
+            )
 
 
 if __name__ == "__main__":
