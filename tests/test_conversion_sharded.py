@@ -229,6 +229,7 @@ def test_slurm_path_submits_the_conversion_array_then_the_merge(raw, reference, 
     staging = sharded.logs_dir(out)
     launcher = Path(sys.executable).parent / "launch_pickled_pipeline"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "SLURM_NODELIST": "node1"}
+
     def run_array_task(step: str, task: int) -> None:
         done = subprocess.run(
             [str(launcher), str(staging / step / "executor.pik")],
