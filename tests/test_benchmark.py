@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 from types import SimpleNamespace
 
 import matplotlib.image
@@ -12,13 +13,19 @@ import numpy as np
 import pytest
 
 from lerobot_egoavflow.experiments import benchmark
-from lerobot_egoavflow.experiments.benchmark import (
+from lerobot_egoavflow.experiments.benchmark import reports, stages
+from lerobot_egoavflow.experiments.benchmark.config import METHODS
+from lerobot_egoavflow.experiments.benchmark.records import (
     FAILURE_CATEGORIES,
-    METHODS,
-    mean_and_se,
-    success_ratio,
-    summarize_method,
+    RECORD_V1_LATER_FIELDS,
+    RESULTS_SCHEMA_VERSION,
+    SCHEMA_VERSION,
+    EpisodeRecord,
+    json_default,
+    read_records,
+    write_records,
 )
+from lerobot_egoavflow.experiments.benchmark.statistics import mean_and_se, success_ratio, summarize_method
 from lerobot_egoavflow.experiments.coverage import (
     CoverageConfig,
     CoverageResult,
@@ -32,6 +39,8 @@ from lerobot_egoavflow.experiments.coverage import (
 from lerobot_egoavflow.features import ACTION, FLOW, STATE
 
 TASK = "spray"
+# The --quick run's episode records as the benchmark wrote them before records carried a schema version.
+V1_RECORDS = Path(__file__).parent / "data" / "benchmark_quick_v1"
 
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -104,7 +113,7 @@ def test_success_ratio_in_the_papers_style():
     assert success_ratio({"egoavflow": 3, "hvi": 0, "fixed": 0}) == math.inf
     assert success_ratio({"egoavflow": 0, "hvi": 0}) is None
     assert success_ratio({"hvi": 4}) is None
-    assert benchmark._fmt_ratio(2.0) == "×2.0" and benchmark._fmt_ratio(None) == "n/a"
+    assert reports._fmt_ratio(2.0) == "×2.0" and reports._fmt_ratio(None) == "n/a"
 
 
 def test_mean_and_standard_error():
@@ -170,7 +179,7 @@ def test_threads_line_says_which_evaluations_did_not_log_their_threads():
         methods = {f"m{i}": {"torch_threads": c} for i, c in enumerate(counts)}
         return {"tasks": {"spray": {"methods": methods}}}
 
-    line = benchmark._threads_line
+    line = reports._threads_line
     assert line(results([1], [1, 2])) == "Evaluation torch threads: 1, 2.\n\n"
     assert "1 (1 task-method evaluations written before" in line(results([1], []))
     assert "not logged" in line(results([], []))
@@ -178,7 +187,7 @@ def test_threads_line_says_which_evaluations_did_not_log_their_threads():
 
 def test_folders_made_before_pi_vs_output_was_a_setting_resume_as_x0(tmp_path):
     """A saved ``view_prediction_type`` of None (or none at all) meant the policy's x0 then."""
-    from lerobot_egoavflow.experiments.benchmark import BenchmarkConfig, check_config
+    from lerobot_egoavflow.experiments.benchmark.config import BenchmarkConfig, check_config
 
     saved = BenchmarkConfig(tasks=(TASK,)).to_dict()
     for legacy in (
@@ -194,6 +203,59 @@ def test_folders_made_before_pi_vs_output_was_a_setting_resume_as_x0(tmp_path):
         assert json.loads((out / "config.json").read_text())["view_prediction_type"] == "sample"
     with pytest.raises(ValueError, match="--view-prediction-type must be"):
         BenchmarkConfig(view_prediction_type="v_prediction")
+
+
+# ---------------------------------------------------------------------------------------------- records
+def test_records_without_a_version_read_as_the_current_format(tmp_path):
+    raw = [json.loads(line) for line in (V1_RECORDS / "egoavflow.jsonl").read_text().splitlines()]
+    assert raw and all("schema_version" not in r for r in raw)
+    records = read_records(V1_RECORDS / "egoavflow.jsonl")
+    assert [r["schema_version"] for r in records] == [SCHEMA_VERSION] * len(raw)
+    assert [{k: v for k, v in r.items() if k != "schema_version"} for r in records] == raw  # nothing lost
+    assert set(records[0]) == set(EpisodeRecord.__annotations__)
+    # The oldest records lack the fields logged later: they read as "not logged".
+    path = tmp_path / "egoavflow.jsonl"
+    path.write_text(json.dumps({k: v for k, v in raw[0].items() if k not in RECORD_V1_LATER_FIELDS}) + "\n")
+    (oldest,) = read_records(path)
+    assert {k: oldest[k] for k in RECORD_V1_LATER_FIELDS} == RECORD_V1_LATER_FIELDS
+    assert oldest["oracle_tracking"] is False and oldest["success_in_image"] is None
+    s = summarize_method([oldest])
+    assert s["successes_in_image"] is None and s["sight_shares"] is None and s["torch_threads"] == []
+    assert s["steps_in_view_share"] is None and s["task_achieved"] == 0
+    # Written back, an upgraded record is a current one.
+    write_records(path, [oldest])
+    assert json.loads(path.read_text())["schema_version"] == SCHEMA_VERSION
+    assert read_records(path) == [oldest]
+
+
+def test_records_of_a_newer_version_or_lacking_a_field_are_refused(tmp_path):
+    raw = json.loads((V1_RECORDS / "hvi.jsonl").read_text().splitlines()[0])
+    path = tmp_path / "hvi.jsonl"
+    path.write_text(json.dumps({**raw, "schema_version": SCHEMA_VERSION + 1}) + "\n")
+    with pytest.raises(ValueError, match=rf"hvi\.jsonl:1: schema_version {SCHEMA_VERSION + 1} .*newer"):
+        read_records(path)
+    lacking = {k: v for k, v in raw.items() if k != "r_vis_mean"}
+    path.write_text(json.dumps(raw) + "\n" + json.dumps(lacking) + "\n")
+    with pytest.raises(
+        ValueError, match=r"hvi\.jsonl:2: episode record \(schema version 1\) lacks r_vis_mean"
+    ):
+        read_records(path)
+
+
+def _assert_close(actual, expected, where="record"):
+    """Equal, floats to 1e-6 relative (the same episode, whatever the summation order of a BLAS)."""
+    if isinstance(expected, dict):
+        assert set(actual) == set(expected), f"{where}: keys {set(actual) ^ set(expected)}"
+        for k in expected:
+            _assert_close(actual[k], expected[k], f"{where}.{k}")
+    elif isinstance(expected, list):
+        assert len(actual) == len(expected), f"{where}: length {len(actual)} != {len(expected)}"
+        for i, (a, e) in enumerate(zip(actual, expected, strict=True)):
+            _assert_close(a, e, f"{where}[{i}]")
+    elif isinstance(expected, float):
+        assert actual == pytest.approx(expected, rel=1e-6, abs=1e-9), where
+    else:
+        assert actual == expected, where
 
 
 # ---------------------------------------------------------------------------------------------- --quick
@@ -213,7 +275,7 @@ def _png_ok(path):
 def test_quick_benchmark_writes_every_output(quick_run):
     out = quick_run
     results = json.loads((out / "results.json").read_text())
-    assert results["schema_version"] == benchmark.SCHEMA_VERSION
+    assert results["schema_version"] == RESULTS_SCHEMA_VERSION
     assert results["config"]["quick"] is True and results["config"]["tasks"] == [TASK]
     assert results["command"].startswith("egoavflow-benchmark --quick")
     for name in ("results.md", "r_vis.png", "failures.png", f"{TASK}/coverage.png", f"{TASK}/coverage.npz"):
@@ -225,8 +287,18 @@ def test_quick_benchmark_writes_every_output(quick_run):
     assert set(task["methods"]) == set(METHODS)
     n = results["config"]["n_episodes"]
     for m, s in task["methods"].items():
-        records = benchmark.read_records(out / TASK / "eval" / f"{m}.jsonl")
+        path = out / TASK / "eval" / f"{m}.jsonl"
+        assert all(
+            json.loads(line)["schema_version"] == SCHEMA_VERSION for line in path.read_text().splitlines()
+        )
+        records = benchmark.read_records(path)
         assert [r["seed"] for r in records] == list(range(n))
+        if benchmark.evaluation_threads(None) == 1:  # the stored run's; another count changes the plans
+            # The same episodes as the stored records of the --quick run, wall time aside.
+            expected = read_records(V1_RECORDS / f"{m}.jsonl")
+            _assert_close(
+                [{**r, "wall_s": None} for r in records], [{**r, "wall_s": None} for r in expected], m
+            )
         assert s["episodes"] == n and 0 <= s["successes"] <= n
         assert s["successes"] + sum(s["failures"].values()) == n
         assert 0.0 <= s["r_vis_mean"] <= 1.0 and s["r_vis_se"] >= 0.0
@@ -386,6 +458,11 @@ def test_quick_benchmark_resumes_and_refuses_other_settings(quick_run):
     hvi = eval_dir / "hvi.jsonl"
     original = benchmark.read_records(hvi)
     hvi.write_text('{"task": "spray", "method": "hvi", "se')  # a line torn by a crash
+    # Records written before records carried a version are kept and read as the current format.
+    fixed = eval_dir / "fixed.jsonl"
+    current = fixed.read_text().splitlines()
+    unversioned = [{k: v for k, v in json.loads(line).items() if k != "schema_version"} for line in current]
+    fixed.write_text("".join(json.dumps(r) + "\n" for r in unversioned))
     state = json.loads((out / TASK / "state.json").read_text())
     assert {"demos", "dataset", "train", "coverage", "fixed_view"} <= set(state)
 
@@ -395,13 +472,14 @@ def test_quick_benchmark_resumes_and_refuses_other_settings(quick_run):
     assert [r["seed"] for r in redone] == [r["seed"] for r in original]
     assert redone[0]["r_vis_mean"] == pytest.approx(original[0]["r_vis_mean"])  # seeded: the same episode
     assert json.loads((out / TASK / "state.json").read_text()) == state
+    assert fixed.read_text().splitlines() == current  # not redone (wall times too), rewritten as version 2
 
     with pytest.raises(ValueError, match=r"config\.json.*train_steps"):
         benchmark.main(["--quick", "--out", str(out), "--steps", "3"])
 
 
 def test_evaluation_threads_default_to_the_stages_setting(monkeypatch):
-    from lerobot_egoavflow.experiments.benchmark import evaluation_threads
+    from lerobot_egoavflow.experiments.benchmark.rollout import evaluation_threads
 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert evaluation_threads(None) == 1 and evaluation_threads(2) == 2
@@ -418,7 +496,7 @@ def test_oracle_tracking_feeds_the_policy_the_true_points_and_h_sets_the_replann
     from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
 
     env = EgoAVFlowEnv(TASK, pixels=False, episode_length=5)
-    model = quick_run / TASK / "train" / "checkpoints" / "last" / "pretrained_model"
+    model = stages.trained_policy_dir(quick_run / TASK / "train")
     runner = benchmark.PolicyRunner(model, env, n_action_steps=2, oracle_tracking=True)
     fed, truth = [], []
     env_preprocessor = runner.env_preprocessor
@@ -503,7 +581,7 @@ def test_viz_of_a_results_folder_replays_the_folders_episode(quick_run, tmp_path
     runner = benchmark.PolicyRunner(setup.policy_path, env)
 
     def as_stored(record):  # the JSON line's content, wall time aside
-        record = json.loads(json.dumps(record, default=benchmark._json_default))
+        record = json.loads(json.dumps(record, default=json_default))
         record.pop("wall_s")
         return record
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from lerobot_egoavflow.experiments.paired_comparison import (
+from lerobot_egoavflow.experiments.benchmark.statistics import (
     compare_methods,
     mcnemar_exact,
     paired_difference,

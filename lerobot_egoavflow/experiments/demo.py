@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from lerobot_egoavflow.experiments.benchmark import demonstration_start_pose
+from lerobot_egoavflow.experiments.benchmark.stages import demonstration_start_pose
 from lerobot_egoavflow.experiments.stages import console_script, run_logged, warmup_steps
 
 REPO_ID = "egoavflow/demo"

@@ -516,7 +516,7 @@ def record_episode(
     png: Path | None = None,
     replan_index: int = 1,
 ) -> VizResult:
-    """Run one episode with ``runner`` (a :class:`~.benchmark.PolicyRunner`), log it to
+    """Run one episode with ``runner`` (a :class:`~.benchmark.rollout.PolicyRunner`), log it to
     ``out_rrd`` and, with ``png``, draw replan number ``replan_index`` (0 = the first; clipped)."""
     out_rrd.parent.mkdir(parents=True, exist_ok=True)
     recorder = EpisodeRecorder(runner.env, runner.policy, out_rrd)
@@ -543,8 +543,10 @@ def results_episode_setup(results: Path, task: str, episode_length: int | None =
     """The episode of an ``egoavflow-benchmark`` folder's evaluation: its policy for ``task``, its
     episode length and the WidowX start pose it evaluated from (``<task>/state.json``), so that a seed
     recorded here is the folder's episode of that seed."""
+    from lerobot_egoavflow.experiments.benchmark.stages import trained_policy_dir
+
     task_dir = results / task
-    policy_path = task_dir / "train" / "checkpoints" / "last" / "pretrained_model"
+    policy_path = trained_policy_dir(task_dir / "train")
     config_path, state_path = results / "config.json", task_dir / "state.json"
     for path in (config_path, state_path):
         if not path.is_file():
@@ -607,7 +609,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import torch
 
-    from lerobot_egoavflow.experiments.benchmark import PolicyRunner, evaluation_threads
+    from lerobot_egoavflow.experiments.benchmark.rollout import PolicyRunner, evaluation_threads
     from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
 
     try:
