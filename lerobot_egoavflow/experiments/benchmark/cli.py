@@ -1,7 +1,8 @@
 """``egoavflow-benchmark``: the paper's simulation experiments (section V), resumable, in one folder.
 
-The command line of :func:`~lerobot_egoavflow.experiments.benchmark.stages.run_benchmark`: every flag sets a
-field of :class:`~lerobot_egoavflow.experiments.benchmark.config.BenchmarkConfig`.
+The command line of :func:`~lerobot_egoavflow.experiments.benchmark.stages.run_benchmark`: ``--out``,
+``--fresh`` and ``--threads`` say where and how to run, every other flag sets a field of
+:class:`~lerobot_egoavflow.experiments.benchmark.config.BenchmarkConfig`.
 """
 
 from __future__ import annotations

@@ -13,15 +13,15 @@ from lerobot_egoavflow.sim.tasks import TASK_NAMES
 
 METHODS = ("egoavflow", "hvi", "fixed")
 METHOD_LABELS = {"egoavflow": "EgoAVFlow", "hvi": "HVI", "fixed": "Best fixed view"}
-METHOD_VIEW_SAMPLING = {"egoavflow": "svdd", "hvi": "prior", "fixed": "prior"}
-
-
+METHOD_VIEW_SAMPLING = {"egoavflow": "svdd", "hvi": "prior", "fixed": "prior"}  # the policy's view_sampling
 EVAL_SEED_BASE = 0  # evaluation episode seeds: 0, 1, ... (the same for every method)
 CALIBRATION_SEED_BASE = 1000  # best-fixed-view calibration seeds, disjoint from the evaluation seeds
 
 
 @dataclass
 class BenchmarkConfig:
+    """Everything that decides a results folder's content (``config.json`` records it)."""
+
     tasks: tuple[str, ...] = TASK_NAMES  # tasks to run (paper: all four)
     methods: tuple[str, ...] = METHODS  # view strategies to evaluate
     n_demos: int = 150  # simulated egocentric human demonstrations per task (paper: 150)

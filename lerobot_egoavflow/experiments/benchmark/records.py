@@ -90,8 +90,10 @@ def upgrade_record(raw: dict, where: str) -> EpisodeRecord:
         )
     record = dict(raw)
     if version == 1:
-        record = {"schema_version": SCHEMA_VERSION, **RECORD_V1_LATER_FIELDS, **record}
-        record["schema_version"] = SCHEMA_VERSION
+        # In the order the current code writes: a whole version-1 record upgrades to the same line.
+        record = {"schema_version": SCHEMA_VERSION, **raw}
+        for field, value in RECORD_V1_LATER_FIELDS.items():
+            record.setdefault(field, value)
     missing = [k for k in EpisodeRecord.__required_keys__ if k not in record]
     if missing:
         raise ValueError(

@@ -273,7 +273,7 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
     t_start = time.perf_counter()
     device = config.resolved_device()
     tasks: dict[str, dict] = {}
-    all_records: dict[str, list[dict]] = {}
+    all_records: dict[str, list[EpisodeRecord]] = {}
     for task in config.tasks:
         task_dir = out / task
         task_dir.mkdir(parents=True, exist_ok=True)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from lerobot_egoavflow.experiments.benchmark.records import FAILURE_CATEGORIES, read_records
+from lerobot_egoavflow.experiments.benchmark.records import FAILURE_CATEGORIES, EpisodeRecord, read_records
 
 
 def mean_and_se(values: Sequence[float]) -> tuple[float, float]:
@@ -29,7 +29,7 @@ def mean_and_se(values: Sequence[float]) -> tuple[float, float]:
     return float(x.mean()), se
 
 
-def summarize_method(records: list[dict]) -> dict:
+def summarize_method(records: list[EpisodeRecord]) -> dict:
     """Success count, mean R_vis +- SE, failure counts and the replans' diagnostics of one method."""
     r_vis, r_vis_se = mean_and_se([r["r_vis_mean"] for r in records])
     failures = {c: sum(r["failure"] == c for r in records) for c in FAILURE_CATEGORIES}
@@ -95,7 +95,7 @@ def summarize_method(records: list[dict]) -> dict:
     return out
 
 
-def sight_shares(records: list[dict]) -> dict[str, float] | None:
+def sight_shares(records: list[EpisodeRecord]) -> dict[str, float] | None:
     """Share of the object's point-steps per sight category (visible, outside the image, hidden by
     the WidowX, the Z1, the scene, the object itself), pooled over episodes; None for records written
     before it was logged."""
@@ -119,7 +119,7 @@ def success_ratio(successes: dict[str, int], method: str = "egoavflow") -> float
     return successes[method] / best_other
 
 
-def paired_comparisons(records: dict[str, list[dict]], method: str = "egoavflow") -> dict[str, dict]:
+def paired_comparisons(records: dict[str, list[EpisodeRecord]], method: str = "egoavflow") -> dict[str, dict]:
     """``method`` against every other method on the same seeded episodes (McNemar's exact test on
     each outcome, Wilcoxon on the per-episode R_vis; :func:`compare_methods`)."""
     if method not in records:
@@ -127,7 +127,7 @@ def paired_comparisons(records: dict[str, list[dict]], method: str = "egoavflow"
     return {m: compare_methods(records[method], r) for m, r in records.items() if m != method}
 
 
-def variant_against_main(task_dir: Path, records: dict[str, list[dict]]) -> dict[str, dict]:
+def variant_against_main(task_dir: Path, records: dict[str, list[EpisodeRecord]]) -> dict[str, dict]:
     """Each method's variant episodes against the same method's episodes in ``task_dir/eval`` (the
     folder's own evaluation, same policy and seeds), where those exist."""
     out = {}
@@ -159,7 +159,7 @@ def aggregate(tasks: dict[str, dict], methods: tuple[str, ...]) -> dict:
     return overall
 
 
-# ---------------------------------------------------------------------------------------------- paired
+# ---------------------------------------------------------------------------- intervals and paired tests
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float] | None:
     """Wilson score interval of a success rate (None without episodes)."""
     if n == 0:
@@ -203,7 +203,7 @@ OUTCOMES = {
 }
 
 
-def compare_methods(records_a: list[dict], records_b: list[dict]) -> dict:
+def compare_methods(records_a: list[EpisodeRecord], records_b: list[EpisodeRecord]) -> dict:
     """Paired comparison of two methods' (or two evaluations') episode records, the benchmark's
     ``.jsonl`` lines, matched by (task, seed): McNemar's test per outcome of :data:`OUTCOMES` (None
     where a record lacks it) and the R_vis difference; episodes only one side has are left out and
