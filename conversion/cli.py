@@ -6,7 +6,8 @@
                       [--depth] [--workers K] [--resume]
 
 Exit status: 0 when every episode was converted, 1 when some were skipped (each with one error line;
-the others are in the dataset), 2 when nothing could be written (bad arguments, board file, output).
+the others are in the dataset), 2 when nothing could be written (bad arguments, board file, output),
+130 / 143 when stopped by SIGINT (Ctrl-C) / SIGTERM (the finished episodes are kept for ``--resume``).
 """
 
 from __future__ import annotations
@@ -34,6 +35,17 @@ def _task_threshold(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"expected TASK=METRES, got {text!r}") from None
 
 
+def _image_size(text: str) -> tuple[int, int]:
+    """``WxH`` -> ``(H, W)``."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+        if w <= 0 or h <= 0:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    return h, w
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="egoavflow-convert",
@@ -56,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", action="store_true", help="add the depth video observation.images.depth")
     p.add_argument("--workers", type=int, default=1, help="episodes converted in parallel processes")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run, or add new episodes")
+    s = p.add_argument_group("dataset shape (default: what most episodes have; the others are skipped)")
+    s.add_argument("--fps", type=int, default=None, help="frames per second of the dataset")
+    s.add_argument("--n-points", type=int, default=None, help="query points N of observation.flow")
+    s.add_argument("--image-size", type=_image_size, default=None, metavar="WxH", help="video size")
     g = p.add_argument_group("conversion")
     g.add_argument(
         "--gripper-threshold", type=float, default=0.06, help="closing distance thumb-index tip, m"
@@ -114,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         print("error: --workers must be >= 1", file=sys.stderr)
         return 2
-    from .dataset_writer import ConversionError, convert_raw_dir
+    from .dataset_writer import ConversionError, ConversionInterrupted, convert_raw_dir
 
     try:
         report = convert_raw_dir(
@@ -133,11 +149,22 @@ def main(argv: list[str] | None = None) -> int:
             encoder_threads=args.encoder_threads,
             private=args.private or None,
             prefetch=not args.no_prefetch,
+            fps=args.fps,
+            n_points=args.n_points,
+            image_hw=args.image_size,
         )
     except (RawFormatError, ConversionError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(format_report(report.episodes, report.failures))
+    except ConversionInterrupted as e:
+        print(f"\n{e}", file=sys.stderr)
+        return 143 if e.signal_name == "SIGTERM" else 130
+    except KeyboardInterrupt:
+        print("\ninterrupted before any episode was converted", file=sys.stderr)
+        return 130
+    print(format_report(report.episodes))  # the skipped episodes' errors were printed as they happened
+    if report.failures:
+        print(f"skipped {len(report.failures)} episodes (errors above): {', '.join(report.failures)}")
     if not report.written:
         print(
             f"no episode could be converted ({len(report.failures)} skipped); no dataset written",

@@ -16,20 +16,31 @@ Design (the datatrove porting pattern of LeRobot, one dataset per shard, then ``
   leaves the output folder untouched (absent, or the previous complete dataset).
 * ``--resume`` keeps the finished shards (and, when the output already exists, the episodes in it) and
   converts only the rest; nothing is converted twice.
+* The dataset's shape (fps, image size, number of query points) is the majority of all episodes (or
+  set explicitly); episodes that differ are skipped and named before any conversion work.
+* Process hygiene: a lock next to the output (``.<name>.lock``) keeps a second conversion from writing
+  the same root; workers end with the converter however it ends (SIGKILL included: they watch its
+  process, and the fork server's death); SIGINT and SIGTERM stop the workers, remove their unfinished
+  shards and raise :class:`ConversionInterrupted`, whose message says what is complete.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import logging
 import multiprocessing
 import os
+import select
 import shutil
+import signal
+import threading
 import time
 import traceback
+from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -41,6 +52,7 @@ from .quality import EpisodeQuality, read_report, write_report
 from .raw_format import (
     BoardSpec,
     RawFormatError,
+    broken_episode_links,
     list_episode_dirs,
     probe_raw_episode,
     read_board,
@@ -57,6 +69,23 @@ class ConversionError(RuntimeError):
     """The conversion as a whole cannot proceed (output exists, incompatible resume, nothing to convert)."""
 
 
+class ConversionInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the conversion; the finished episodes are kept for ``--resume``."""
+
+    def __init__(self, signal_name: str, complete: int, total: int, staging: Path):
+        self.signal_name = signal_name
+        self.complete = complete
+        self.total = total
+        super().__init__(
+            f"interrupted by {signal_name}: {complete} of {total} episodes are converted and kept in "
+            f"{staging}; run the same command with --resume to convert the rest"
+        )
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt."""
+
+
 @dataclass
 class WriterOptions:
     video: bool = True  # store the colour frames as the video feature observation.images.ego
@@ -65,6 +94,10 @@ class WriterOptions:
     crf: int | None = None  # RGB quality (None = LeRobot's default for the codec)
     encoder_threads: int | None = None  # encoder threads per worker (None = the codec decides)
     robot_type: str = ROBOT_TYPE  # robot_type stored in info.json
+    # The dataset's shape; None: the value most episodes have (the others are skipped and named).
+    fps: int | None = None  # frames per second
+    n_points: int | None = None  # query points N of observation.flow
+    image_hw: tuple[int, int] | None = None  # (height, width) of the video features
 
 
 @dataclass(frozen=True)
@@ -270,11 +303,40 @@ def _error_result(episode_dir: Path, error: Exception) -> dict[str, Any]:
     }
 
 
-def _worker_init() -> None:
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with(pid: int) -> None:
+    """End this process (SIGKILL) as soon as process ``pid`` ends, however it ends.
+
+    A worker's parent is the fork server, not the converter: ``PR_SET_PDEATHSIG`` covers the fork
+    server's death, and a thread blocked on a pidfd of the converter covers the converter's (a pidfd
+    becomes readable when its process exits, and cannot be confused with a later process of that pid).
+    """
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    try:
+        pidfd = os.pidfd_open(pid)
+    except ProcessLookupError:  # the converter is already gone
+        os.kill(os.getpid(), signal.SIGKILL)
+        return
+
+    def watch() -> None:
+        select.select([pidfd], [], [])
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="egoavflow-converter-watch", daemon=True).start()
+
+
+def _worker_init(converter_pid: int | None = None) -> None:
     import cv2
     import datasets
     import torch
 
+    # Ctrl-C reaches the whole process group; the converter stops the workers itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if converter_pid is not None:
+        _die_with(converter_pid)
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     datasets.disable_progress_bars()
@@ -338,37 +400,155 @@ def _run_in_this_process(
                 result = _write_job(job, result, on_frame)  # the episode's frames are dropped here
             done(job, result)
         return
-    pool = ThreadPoolExecutor(1, thread_name_prefix="egoavflow-prefetch")
+    upcoming = _in_background(_prepare_job, jobs[0]) if jobs else None
+    for i, job in enumerate(jobs):
+        result = upcoming()
+        upcoming = _in_background(_prepare_job, jobs[i + 1]) if i + 1 < len(jobs) else None
+        if isinstance(result, ConvertedEpisode):
+            result = _write_job(job, result, on_frame)
+        done(job, result)
+
+
+def _in_background(fn: Callable[..., Any], *args: Any) -> Callable[[], Any]:
+    """Run ``fn(*args)`` (which never raises) in a daemon thread; returns a function that waits for it.
+
+    A daemon thread, not an executor's: on an interrupt the process exits without waiting for the
+    episode being prefetched (it is only read and converted, nothing of it is written).
+    """
+    box: list[Any] = []
+    thread = threading.Thread(target=lambda: box.append(fn(*args)), name="egoavflow-prefetch", daemon=True)
+    thread.start()
+
+    def result() -> Any:
+        thread.join()
+        return box[0]
+
+    return result
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Kill the pool's worker processes now, running jobs included.
+
+    ``ProcessPoolExecutor.shutdown`` waits for running jobs (Python 3.14 adds ``kill_workers``); the
+    processes are therefore taken from the executor's process table.
+    """
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for p in processes:
+        with contextlib.suppress(Exception):
+            p.kill()
+    for p in processes:
+        with contextlib.suppress(Exception):
+            p.join(5)
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """Within the main thread, SIGTERM raises :class:`_Terminated` (a KeyboardInterrupt) like Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise _Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
     try:
-        upcoming: Future | None = pool.submit(_prepare_job, jobs[0]) if jobs else None
-        for i, job in enumerate(jobs):
-            result = upcoming.result()
-            upcoming = pool.submit(_prepare_job, jobs[i + 1]) if i + 1 < len(jobs) else None
-            if isinstance(result, ConvertedEpisode):
-                result = _write_job(job, result, on_frame)
-            done(job, result)
+        yield
     finally:
-        # On an interrupt, do not wait for the episode being prefetched (nothing of it is written).
-        pool.shutdown(wait=False, cancel_futures=True)
+        signal.signal(signal.SIGTERM, previous)
 
 
 # ---------------------------------------------------------------------------------------------- a raw folder
 
 
-def _probe_spec(episode_dirs: list[Path]) -> tuple[DatasetSpec | None, dict[str, int]]:
-    """Spec from the first episode whose meta.json and tracks read, and frame counts (for progress)."""
-    spec = None
-    counts = {}
+@dataclass(frozen=True)
+class _Probe:
+    """What one episode says about the dataset's shape (meta.json and the tracks, no images)."""
+
+    fps: int
+    image_hw: tuple[int, int]
+    n_points: int
+
+
+def _probe_all(episode_dirs: list[Path]) -> tuple[dict[str, _Probe], dict[str, int]]:
+    """The shape of every episode whose meta.json and tracks read, and frame counts (for progress)."""
+    probes, counts = {}, {}
     for d in episode_dirs:
         counts[d.name] = len(list((d / "depth").glob("*.png"))) if (d / "depth").is_dir() else 0
-        if spec is not None:
-            continue
         try:
             fps, cam, n_points = probe_raw_episode(d)
         except RawFormatError:
+            continue  # its conversion reports why
+        probes[d.name] = _Probe(round(fps), (cam.height, cam.width), n_points)
+    return probes, counts
+
+
+_SPEC_FLAGS = {"fps": "--fps", "image_hw": "--image-size", "n_points": "--n-points"}
+
+
+def _majority(probes: dict[str, _Probe], key: str, given: Any) -> Any:
+    """The value of ``key`` most episodes have (or ``given``); a tie is refused, naming the flag."""
+    if given is not None:
+        return given
+    ranked = Counter(getattr(p, key) for p in probes.values()).most_common()
+    if len(ranked) > 1 and ranked[0][1] == ranked[1][1]:
+        values = ", ".join(f"{n} episodes with {v}" for v, n in ranked)
+        flag = _SPEC_FLAGS[key]
+        raise ConversionError(f"no majority for the dataset's {key} ({values}); set it with {flag}")
+    return ranked[0][0]
+
+
+def _choose_spec(probes: dict[str, _Probe], writer: WriterOptions) -> DatasetSpec | None:
+    """The dataset's shape from all episodes: the majority of each of fps, image size and N."""
+    if not probes:
+        return None
+    hw = writer.image_hw
+    return DatasetSpec(
+        fps=_majority(probes, "fps", writer.fps),
+        image_hw=_majority(probes, "image_hw", tuple(hw) if hw is not None else None),
+        n_points=_majority(probes, "n_points", writer.n_points),
+    )
+
+
+def _spec_outliers(
+    probes: dict[str, _Probe], spec: DatasetSpec, writer: WriterOptions, names: list[str]
+) -> dict[str, RawFormatError]:
+    """The episodes among ``names`` whose shape differs from ``spec``, each with its error."""
+    out = {}
+    votes = len(probes)
+
+    def share(key: str, value: Any) -> str:
+        if getattr(writer, key) is not None:
+            return f"set by {_SPEC_FLAGS[key]}"
+        n = sum(getattr(p, key) == value for p in probes.values())
+        return f"{n} of {votes} episodes; {_SPEC_FLAGS[key]} sets it"
+
+    for name in names:
+        p = probes.get(name)
+        if p is None:
             continue
-        spec = DatasetSpec(fps=round(fps), image_hw=(cam.height, cam.width), n_points=n_points)
-    return spec, counts
+        if p.fps != spec.fps:
+            out[name] = RawFormatError(
+                name, "meta.json", "fps", f"{p.fps}, the dataset has {spec.fps} ({share('fps', spec.fps)})"
+            )
+        elif p.n_points != spec.n_points:
+            out[name] = RawFormatError(
+                name,
+                "cotracker",
+                "tracks",
+                f"{p.n_points} query points, the dataset has {spec.n_points} "
+                f"({share('n_points', spec.n_points)})",
+            )
+        elif (writer.video or writer.depth) and p.image_hw != tuple(spec.image_hw):
+            (h, w), (sh, sw) = p.image_hw, spec.image_hw
+            out[name] = RawFormatError(
+                name,
+                "meta.json",
+                "camera",
+                f"image size {w}x{h}, the dataset has {sw}x{sh} ({share('image_hw', tuple(spec.image_hw))})",
+            )
+    return out
 
 
 def _staging_dir(root: Path) -> Path:
@@ -409,7 +589,38 @@ def _quiet_writer_output():
             datasets.enable_progress_bars()
 
 
-@_quiet_writer_output()
+def _output_root(root: Path) -> Path:
+    """``root`` checked to be usable as the output folder (its parent is created)."""
+    for p in (root, *root.parents):
+        if p.exists() and not p.is_dir():
+            what = "--root" if p == root else f"--root's parent {p}"
+            raise ConversionError(f"{what} is a file, not a folder: choose a folder for the dataset")
+        if p.exists():
+            break
+    root.parent.mkdir(parents=True, exist_ok=True)
+    return root
+
+
+@contextlib.contextmanager
+def _output_lock(root: Path):
+    """Hold ``.<name>.lock`` next to ``root`` so that no second conversion writes the same dataset."""
+    from filelock import FileLock, Timeout
+
+    path = root.parent / f".{root.name}.lock"
+    lock = FileLock(path)
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise ConversionError(
+            f"another egoavflow-convert is writing {root} (it holds {path}); wait for it to finish, "
+            "or choose another --root"
+        ) from None
+    try:
+        yield
+    finally:
+        lock.release()
+
+
 def write_dataset(
     raw_dir: str | Path,
     repo_id: str,
@@ -427,22 +638,59 @@ def write_dataset(
     """Convert ``raw_dir`` into the LeRobotDataset ``repo_id`` at ``root`` (see the module docstring).
 
     ``prefetch`` (one worker only): convert the next episode while the current one is encoded.
+
+    Raises:
+        ConversionError: the conversion as a whole cannot run (see the message).
+        ConversionInterrupted: SIGINT or SIGTERM; the finished episodes are kept for ``resume``.
     """
     from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    root = _output_root(Path(root) if root is not None else HF_LEROBOT_HOME / repo_id)
+    with _output_lock(root), _quiet_writer_output(), _sigterm_as_interrupt():
+        return _write_dataset_locked(
+            Path(raw_dir),
+            repo_id,
+            root,
+            options,
+            writer,
+            workers,
+            resume,
+            push_to_hub,
+            private,
+            progress,
+            log,
+            prefetch,
+        )
+
+
+def _write_dataset_locked(
+    raw: Path,
+    repo_id: str,
+    root: Path,
+    options: ConversionOptions,
+    writer: WriterOptions,
+    workers: int,
+    resume: bool,
+    push_to_hub: bool,
+    private: bool | None,
+    progress: bool,
+    log: Callable[[str], None] | None,
+    prefetch: bool,
+) -> ConversionReport:
     from tqdm.auto import tqdm
 
     say = log or (lambda msg: tqdm.write(msg))
     t_start = time.perf_counter()
-    raw = Path(raw_dir)
-    root = Path(root) if root is not None else HF_LEROBOT_HOME / repo_id
     staging = _staging_dir(root)
     board = read_board(raw)
     episode_dirs = list_episode_dirs(raw)
-    if not episode_dirs:
+    broken = broken_episode_links(raw)
+    if not episode_dirs and not broken:
         raise ConversionError(f"{raw}: no episode folders found")
 
     existing: list[EpisodeQuality] = []
-    spec, frame_counts = _probe_spec(episode_dirs)
+    probes, frame_counts = _probe_all(episode_dirs)
+    spec = None
     if root.exists() and any(root.iterdir()):
         if not resume:
             raise ConversionError(
@@ -474,19 +722,26 @@ def write_dataset(
                 "rerun with the same ones, or delete it to start over"
             )
     if spec is None:
+        spec = _choose_spec(probes, writer)
+    if spec is None:
         spec = DatasetSpec(30, (480, 640), 1)  # every episode is unreadable; each will report why
     (staging / "episodes").mkdir(parents=True, exist_ok=True)
     state_path.write_text(json.dumps(_state(repo_id, spec, options, writer), indent=2) + "\n")
-    for tmp in (staging / "episodes").glob(".tmp-*"):
-        shutil.rmtree(tmp, ignore_errors=True)
+    _remove_unfinished_shards(staging)
 
     done_before = {q.episode for q in existing}
     shards = {d.name: staging / "episodes" / d.name for d in episode_dirs}
-    todo = [d for d in episode_dirs if d.name not in done_before and not shards[d.name].is_dir()]
-    if resume and len(todo) < len(episode_dirs):
-        say(f"resuming: {len(episode_dirs) - len(todo)} episodes already converted, {len(todo)} to go")
+    pending = [d for d in episode_dirs if d.name not in done_before and not shards[d.name].is_dir()]
+    if resume and len(pending) < len(episode_dirs):
+        say(f"resuming: {len(episode_dirs) - len(pending)} episodes already converted, {len(pending)} to go")
 
     report = ConversionReport(repo_id=repo_id, root=root)
+    # Broken links and episodes of another shape are skipped before any conversion work.
+    outliers = _spec_outliers(probes, spec, writer, [d.name for d in pending])
+    for error in [*broken, *outliers.values()]:
+        report.failures[error.episode] = str(error)
+        say(f"error: {error}")
+    todo = [d for d in pending if d.name not in outliers]
     bar_eps = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress)
     bar_frames = tqdm(
         total=sum(frame_counts[d.name] for d in todo), desc="frames", unit="fr", disable=not progress
@@ -510,24 +765,40 @@ def write_dataset(
         if writer.encoder_threads is None:
             writer = replace(writer, encoder_threads=per_worker)
     jobs = [(d, shards[d.name], board, options, writer, spec, repo_id) for d in todo]
-    if workers <= 1:
-        written = {"frames": bar_frames.n}
+    try:
+        if workers <= 1:
+            written = {"frames": bar_frames.n}
 
-        def done(job: tuple, result: dict[str, Any]) -> None:  # complete the bar for skipped frames
-            bar_frames.update(max(0, frame_counts[job[0].name] - (bar_frames.n - written["frames"])))
-            written["frames"] = bar_frames.n
-            collect(result)
+            def done(job: tuple, result: dict[str, Any]) -> None:  # complete the bar for skipped frames
+                bar_frames.update(max(0, frame_counts[job[0].name] - (bar_frames.n - written["frames"])))
+                written["frames"] = bar_frames.n
+                collect(result)
 
-        _run_in_this_process(jobs, prefetch, lambda: bar_frames.update(1), done)
-    else:
-        n_proc = min(workers, len(jobs)) or 1
-        with ProcessPoolExecutor(
-            max_workers=n_proc, mp_context=worker_context(), initializer=_worker_init
-        ) as pool:
-            futures = {pool.submit(_shard_job, job): job[0].name for job in jobs}
-            for fut in as_completed(futures):
-                collect(fut.result())
-                bar_frames.update(frame_counts[futures[fut]])
+            _run_in_this_process(jobs, prefetch, lambda: bar_frames.update(1), done)
+        else:
+            n_proc = min(workers, len(jobs)) or 1
+            pool = ProcessPoolExecutor(
+                max_workers=n_proc,
+                mp_context=worker_context(),
+                initializer=_worker_init,
+                initargs=(os.getpid(),),
+            )
+            try:
+                futures = {pool.submit(_shard_job, job): job[0].name for job in jobs}
+                for fut in as_completed(futures):
+                    collect(fut.result())
+                    bar_frames.update(frame_counts[futures[fut]])
+            except BaseException:
+                _stop_workers(pool)
+                raise
+            pool.shutdown(wait=True)
+    except KeyboardInterrupt as e:
+        bar_eps.close()
+        bar_frames.close()
+        _remove_unfinished_shards(staging)
+        complete = len(done_before) + sum(shards[d.name].is_dir() for d in episode_dirs)
+        name = "SIGTERM" if isinstance(e, _Terminated) else "SIGINT"
+        raise ConversionInterrupted(name, complete, len(episode_dirs), staging) from e
     bar_eps.close()
     bar_frames.close()
 
@@ -553,6 +824,12 @@ def write_dataset(
         LeRobotDataset(repo_id, root=root).push_to_hub(private=private)
     report.wall_s = time.perf_counter() - t_start
     return report
+
+
+def _remove_unfinished_shards(staging: Path) -> None:
+    """Delete the shards being written when a run stopped (their writers are gone)."""
+    for tmp in (staging / "episodes").glob(".tmp-*"):
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @contextlib.contextmanager
@@ -675,15 +952,28 @@ def convert_raw_dir(
     crf: int | None = None,
     encoder_threads: int | None = None,
     prefetch: bool = True,
+    fps: int | None = None,
+    n_points: int | None = None,
+    image_hw: tuple[int, int] | None = None,
 ):
     """Convert every episode of ``raw_dir`` into the LeRobotDataset ``repo_id`` at ``root``.
 
     Bad episodes are reported (one line each, through ``log``) and skipped; the dataset appears at
     ``root`` only once complete (see :func:`write_dataset`). With one
     worker and ``prefetch``, episode k+1 is converted while episode k is encoded (two episodes in
-    memory). Returns a :class:`ConversionReport`.
+    memory). ``fps``, ``n_points`` and ``image_hw`` fix the dataset's shape (default: the majority of the
+    episodes). Returns a :class:`ConversionReport`.
     """
-    writer = WriterOptions(video=video, depth=depth, vcodec=vcodec, crf=crf, encoder_threads=encoder_threads)
+    writer = WriterOptions(
+        video=video,
+        depth=depth,
+        vcodec=vcodec,
+        crf=crf,
+        encoder_threads=encoder_threads,
+        fps=fps,
+        n_points=n_points,
+        image_hw=tuple(image_hw) if image_hw is not None else None,
+    )
     return write_dataset(
         raw_dir,
         repo_id,

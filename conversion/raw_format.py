@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -30,6 +31,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from lerobot_egoavflow.board import BOARD_FILE, BoardSpec
 from lerobot_egoavflow.errors import RawFormatError
@@ -106,9 +108,24 @@ class RawEpisode:
 def list_episode_dirs(raw_dir: str | Path) -> list[Path]:
     """Episode folders of a raw directory (every sub-folder not starting with '.' or '_'), sorted by name."""
     raw = Path(raw_dir)
-    if not raw.is_dir():
+    if not raw.exists():
         raise RawFormatError(None, str(raw), "-", "raw directory does not exist")
+    if not raw.is_dir():
+        raise RawFormatError(None, str(raw), "-", "is a file, not the raw directory")
     return sorted(p for p in raw.iterdir() if p.is_dir() and not p.name.startswith((".", "_")))
+
+
+def broken_episode_links(raw_dir: str | Path) -> list[RawFormatError]:
+    """One error per symbolic link in the raw directory whose target does not exist.
+
+    Such a link is most likely an episode stored on a disk that is not mounted: it is reported rather
+    than left out without a word, as a plain file would be.
+    """
+    errors = []
+    for p in sorted(Path(raw_dir).iterdir()):
+        if p.is_symlink() and not p.exists() and not p.name.startswith((".", "_")):
+            errors.append(RawFormatError(p.name, p.name, "-", f"broken symbolic link (to {os.readlink(p)})"))
+    return errors
 
 
 class _Reader:
@@ -168,6 +185,7 @@ class _Reader:
         except cv2.error:
             fits = False
         if fits and not np.array_equal(first, _NOT_DECODED[: first.size]):
+            self.verify_image(file, path)
             return
         img = cv2.imread(str(path), flags)
         if img is None:
@@ -177,7 +195,25 @@ class _Reader:
             raise self.fail(
                 file, "-", f"decoded as {img.dtype} {img.shape}, expected {dst.dtype} {dst.shape}"
             )
+        self.verify_image(file, path)
         dst[...] = img
+
+    def verify_image(self, file: str, path: Path) -> None:
+        """Fail on a damaged image file that OpenCV decoded in part.
+
+        ``cv2.imread`` into ``dst`` returns what libpng or libjpeg could read of a truncated or corrupt
+        file and only logs the error. Pillow checks it instead: a PNG's chunk CRCs and its end
+        (``verify()``, no decompression), a JPEG by decoding it in full (``load()``, which fails on a
+        truncated file; JPEG has no checksum, so a flipped bit that still decodes cannot be found).
+        """
+        try:
+            with Image.open(path) as img:
+                if img.format == "PNG":
+                    img.verify()
+                else:
+                    img.load()
+        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
+            raise self.fail(file, "-", f"corrupt or truncated image ({e})") from e
 
     def fail(self, file: str, field: str, reason: str) -> RawFormatError:
         return RawFormatError(self.name, file, field, reason)
@@ -261,19 +297,39 @@ class _Reader:
         return self.decode_video(path, camera)
 
     def decode_video(self, path: Path, camera: PinholeCamera) -> np.ndarray:
+        """Every frame of ``rgb.mp4``, failing on a frame the decoder could not decode cleanly.
+
+        FFmpeg conceals damaged frames (it fills them from their neighbours) and only logs the error,
+        so its error-level log lines are captured (from all threads: the frame threads decode) and a
+        frame flagged corrupt, or fewer frames than the container declares, fail the file. A damaged
+        bit stream that still parses (H.264 carries no checksum) cannot be told from a clean one.
+        """
         import av
+        import av.logging
 
         frames = []
+        level = av.logging.get_level()
+        av.logging.set_level(av.logging.ERROR)
         try:
-            with av.open(str(path)) as container:
+            with av.logging.Capture(local=False) as logs, av.open(str(path)) as container:
                 stream = container.streams.video[0]
                 stream.thread_type = "AUTO"
+                declared = int(stream.frames or 0)
                 for frame in container.decode(stream):
+                    if frame.is_corrupt:
+                        raise self.fail(path.name, "-", f"frame {len(frames)} is corrupt")
                     frames.append(self.check_size(frame.to_ndarray(format="rgb24"), camera, path.name))
         except (av.error.FFmpegError, IndexError) as e:
             raise self.fail(path.name, "-", f"unreadable video ({e})") from e
+        finally:
+            av.logging.set_level(level)
+        errors = [msg.strip() for lvl, _, msg in logs if lvl <= av.logging.ERROR]
+        if errors:
+            raise self.fail(path.name, "-", f"corrupt video ({len(errors)} decoder errors: {errors[0]})")
         if not frames:
             raise self.fail(path.name, "-", "video has no frames")
+        if declared and len(frames) != declared:
+            raise self.fail(path.name, "-", f"{len(frames)} frames decoded, the file declares {declared}")
         return np.stack(frames)
 
     def check_size(self, img: np.ndarray, camera: PinholeCamera, file: str) -> np.ndarray:
