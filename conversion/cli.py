@@ -21,7 +21,7 @@ from pathlib import Path
 from .convert import ConversionOptions
 from .hand_to_gripper import HandToGripperConfig
 from .marker_frame import AlignmentConfig
-from .quality import REPORT_FILE, format_report
+from .quality import REPORT_FILE, PlausibilityConfig, format_report
 from .raw_format import RawFormatError
 
 
@@ -95,6 +95,40 @@ def build_parser() -> argparse.ArgumentParser:
         "--smooth-sigma", type=float, default=0.0, help="Gaussian smoothing of the gripper, frames"
     )
     g.add_argument("--no-hand-depth", action="store_true", help="keep HaMeR's depth (no depth alignment)")
+    c = p.add_argument_group("plausibility checks (limits documented in docs/dataset.md)")
+    c.add_argument("--no-plausibility-checks", action="store_true", help="skip the checks below")
+    c.add_argument(
+        "--hand-size",
+        type=float,
+        nargs=2,
+        default=PlausibilityConfig.hand_size_m,
+        metavar=("MIN", "MAX"),
+        help="wrist to middle knuckle, metres",
+    )
+    c.add_argument(
+        "--hand-depth-ratio",
+        type=float,
+        default=PlausibilityConfig.hand_depth_ratio_max,
+        help="largest ratio (either way) of the depth image at the hand to the hand's depth",
+    )
+    c.add_argument(
+        "--track-outside",
+        type=float,
+        default=PlausibilityConfig.track_max_outside,
+        help="largest share of visible track points outside the image",
+    )
+    c.add_argument(
+        "--track-photometric-ratio",
+        type=float,
+        default=PlausibilityConfig.track_photometric_ratio,
+        help="grey-level change along the tracks, own resolution over another, above which they are refused",
+    )
+    c.add_argument(
+        "--slam-motion-ratio",
+        type=float,
+        default=PlausibilityConfig.slam_motion_ratio_max,
+        help="largest ratio (either way) of the SLAM camera motion to the board's",
+    )
     e = p.add_argument_group("encoding and speed")
     e.add_argument("--vcodec", default="libsvtav1", help="RGB video codec (libsvtav1, h264, hevc, ...)")
     e.add_argument("--crf", type=int, default=None, help="RGB video quality (lower is better)")
@@ -120,6 +154,14 @@ def options_from_args(args: argparse.Namespace) -> ConversionOptions:
         task_gripper_thresholds=dict(args.task_threshold),
         board_every=args.board_every,
         threads=args.threads,
+        plausibility=PlausibilityConfig(
+            enabled=not args.no_plausibility_checks,
+            hand_size_m=tuple(args.hand_size),
+            hand_depth_ratio_max=args.hand_depth_ratio,
+            track_max_outside=args.track_outside,
+            track_photometric_ratio=args.track_photometric_ratio,
+            slam_motion_ratio_max=args.slam_motion_ratio,
+        ),
     )
 
 

@@ -31,10 +31,11 @@ from lerobot_egoavflow.flow3d import (
     unproject_tracks,
 )
 from lerobot_egoavflow.geometry.pose_vector import camera_pose9_from_transform, gripper_pose10_from_transform
+from lerobot_egoavflow.geometry.se3 import invert_transform
 
 from .hand_to_gripper import HandToGripperConfig, hand_to_gripper, smooth_poses
 from .marker_frame import AlignmentConfig, BoardDetector, align_world_to_marker
-from .quality import EpisodeQuality
+from .quality import EpisodeQuality, PlausibilityConfig, check_camera_motion, check_hand, check_tracks
 from .raw_format import BoardSpec, RawEpisode, RawFormatError, read_raw_episode
 
 BOARD_RUN_FRAMES = 16  # board searches seeded by the previous frame's pose; each run starts afresh
@@ -44,6 +45,7 @@ BOARD_RUN_FRAMES = 16  # board searches seeded by the previous frame's pose; eac
 class ConversionOptions:
     hand: HandToGripperConfig = field(default_factory=HandToGripperConfig)  # hand -> gripper settings
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)  # SLAM -> marker fit settings
+    plausibility: PlausibilityConfig = field(default_factory=PlausibilityConfig)  # implausible input checks
     # Gripper closing thresholds by task string; they override ``hand.close_threshold_m`` (and a
     # ``gripper_threshold_m`` in an episode's meta.json overrides both).
     task_gripper_thresholds: dict[str, float] = field(default_factory=dict)
@@ -163,7 +165,8 @@ def convert_episode(
     """Convert one raw episode folder (or an already read ``raw``) into marker-frame dataset frames.
 
     Raises:
-        RawFormatError: the episode's files are invalid, or the board is never detected.
+        RawFormatError: the episode's files are invalid, the board is never detected, or the hand, the
+            tracks or the SLAM trajectory are implausible (``options.plausibility``).
     """
     opts = options or ConversionOptions()
     timings: dict[str, float] = {}
@@ -179,6 +182,17 @@ def convert_episode(
     if raw is None:
         raw = read_raw_episode(episode_dir, threads=opts.threads)
     name = raw.name or Path(episode_dir).name
+    check_tracks(name, "cotracker", raw.tracks, raw.visibility, raw.camera, opts.plausibility, raw.rgb)
+    check_hand(
+        name,
+        "hamer",
+        raw.keypoints_3d,
+        raw.hand_valid,
+        raw.depth,
+        raw.camera,
+        raw.depth_scale,
+        opts.plausibility,
+    )
     lap("decode")
 
     T_cam_marker, det_frames = detect_boards(raw, board, opts)
@@ -193,6 +207,14 @@ def convert_episode(
         )
     alignment = align_world_to_marker(raw.T_world_cam[det_frames], T_cam_marker, opts.alignment)
     T_marker_cam = alignment.apply(raw.T_world_cam)
+    check_camera_motion(
+        name,
+        invert_transform(T_cam_marker),
+        T_marker_cam[det_frames],
+        alignment.scale,
+        alignment.scale_estimated,
+        opts.plausibility,
+    )
     lap("alignment")
 
     # The depth is read in the recorder's units where it is sampled: an episode-sized float copy

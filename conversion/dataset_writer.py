@@ -307,14 +307,17 @@ _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 def _die_with(pid: int) -> None:
-    """End this process (SIGKILL) as soon as process ``pid`` ends, however it ends.
+    """End this worker (SIGKILL) as soon as the converter process ``pid`` ends, however it ends.
 
     A worker's parent is the fork server, not the converter: ``PR_SET_PDEATHSIG`` covers the fork
     server's death, and a thread blocked on a pidfd of the converter covers the converter's (a pidfd
     becomes readable when its process exits, and cannot be confused with a later process of that pid).
+    The fork server itself notices the converter's death too, but its interpreter, with LeRobot
+    loaded, takes seconds to exit; the worker that sees the converter gone ends it at once.
     """
     libc = ctypes.CDLL(None, use_errno=True)
     libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    server = os.getppid()
     try:
         pidfd = os.pidfd_open(pid)
     except ProcessLookupError:  # the converter is already gone
@@ -323,6 +326,9 @@ def _die_with(pid: int) -> None:
 
     def watch() -> None:
         select.select([pidfd], [], [])
+        if server not in (pid, 1) and os.getppid() == server:
+            with contextlib.suppress(OSError):
+                os.kill(server, signal.SIGKILL)
         os.kill(os.getpid(), signal.SIGKILL)
 
     threading.Thread(target=watch, name="egoavflow-converter-watch", daemon=True).start()

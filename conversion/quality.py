@@ -1,4 +1,5 @@
-"""Per-episode quality report of a conversion, stored with the dataset and printed at the end.
+"""Per-episode quality report of a conversion, stored with the dataset and printed at the end, and the
+plausibility checks that refuse finite but implausible inputs (:class:`PlausibilityConfig`).
 
 The report is ``meta/egoavflow_conversion.json`` in the dataset folder: one entry per dataset episode
 (in ``episode_index`` order, with the raw folder it came from), the episodes that were skipped with
@@ -13,6 +14,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from lerobot_egoavflow.errors import RawFormatError
+from lerobot_egoavflow.flow3d import robust_depth_at
+from lerobot_egoavflow.geometry.camera import PinholeCamera
 
 REPORT_FILE = "meta/egoavflow_conversion.json"
 
@@ -109,3 +114,252 @@ def write_report(
 def read_report(root: str | Path) -> dict[str, Any] | None:
     path = Path(root) / REPORT_FILE
     return json.loads(path.read_text()) if path.is_file() else None
+
+
+# ---------------------------------------------------------------------------------------------- plausibility
+
+
+@dataclass
+class PlausibilityConfig:
+    """Limits of the checks that refuse finite but implausible inputs (see docs/dataset.md).
+
+    Each failed check raises one RawFormatError with the value measured and its likely cause.
+    """
+
+    enabled: bool = True  # run the checks below
+    # Wrist to middle-finger knuckle (OpenPose joints 0 and 9), median over frames: 0.07-0.10 m for adult
+    # hands (HaMeR's MANO hand about 0.09 m); millimetre keypoints read about 90 "m".
+    hand_size_m: tuple[float, float] = (0.04, 0.2)
+    # Depth image at the hand's keypoints over the keypoints' own depth (median of all readings): HaMeR is
+    # within about 30 % where the image shows the hand; a hand from another camera is not.
+    hand_depth_ratio_max: float = 2.0  # ratio (or its inverse) above which the hand is refused
+    hand_min_in_image: float = 0.5  # share of hand frames whose wrist must project into the image
+    # Visible track samples outside the image by more than the margin: tracked at another resolution.
+    track_margin_px: float = 2.0  # pixels beyond the border still counted as inside
+    track_max_outside: float = 0.02  # share of visible samples allowed outside
+    # Tracks whose grey level changes (frame to frame, median) this many times less when read at
+    # another common resolution were computed at that resolution; the floor (grey levels) keeps
+    # sensor noise on a still, textureless scene from deciding.
+    track_photometric_ratio: float = 3.0
+    track_photometric_floor: float = 1.0
+    track_min_samples: int = 20  # visible point pairs needed for that comparison
+    # Camera motion in the SLAM trajectory (scale applied) against the motion the board shows: the
+    # median distance of the camera positions from their median, over the frames with a board pose.
+    slam_motion_ratio_max: float = 1.5  # ratio (or its inverse) above which the trajectory is refused
+    slam_min_motion_m: float = 0.02  # below this board motion the ratio is not tested (too noisy)
+
+
+# Sizes a tracker's input is commonly resized to (width, height), smallest first after the image's own.
+_COMMON_SIZES = [
+    (256, 256),
+    (320, 240),
+    (384, 384),
+    (512, 384),
+    (512, 512),
+    (640, 360),
+    (640, 480),
+    (848, 480),
+    (960, 540),
+    (1024, 768),
+    (1280, 720),
+    (1280, 960),
+    (1920, 1080),
+    (3840, 2160),
+]
+_UNITS = [(1000.0, "millimetres"), (100.0, "centimetres")]
+
+
+def check_hand(
+    name: str,
+    file: str,
+    keypoints_t213: np.ndarray,
+    valid_t: np.ndarray,
+    depth_thw: np.ndarray,
+    camera: PinholeCamera,
+    depth_scale: float,
+    config: PlausibilityConfig,
+) -> None:
+    """Refuse hand keypoints of implausible size, outside the image or at another depth than the image's."""
+    if not config.enabled or not valid_t.any():
+        return
+    kp = np.asarray(keypoints_t213, dtype=np.float64)[valid_t]
+    size = float(np.median(np.linalg.norm(kp[:, 9] - kp[:, 0], axis=-1)))
+    lo, hi = config.hand_size_m
+    if not lo <= size <= hi:
+        cause = next(
+            (
+                f"keypoints_3d looks like {unit} (x{f:g}), it must be metres"
+                for f, unit in _UNITS
+                if lo <= size / f <= hi
+            ),
+            "not a hand in metres",
+        )
+        raise RawFormatError(
+            name,
+            file,
+            "keypoints_3d",
+            f"hand size {size:.4g} m (wrist to middle knuckle, median; plausible {lo:g}-{hi:g} m): {cause}",
+        )
+    uv, z = camera.project(kp)
+    inside = (
+        (uv[..., 0] >= 0) & (uv[..., 0] < camera.width) & (uv[..., 1] >= 0) & (uv[..., 1] < camera.height)
+    )
+    in_image = float(inside[:, 0].mean())
+    if in_image < config.hand_min_in_image:
+        raise RawFormatError(
+            name,
+            file,
+            "keypoints_3d",
+            f"the wrist projects into the image in only {in_image:.0%} of the hand "
+            f"frames (at least {config.hand_min_in_image:.0%} expected): keypoints from another camera "
+            "or in another frame",
+        )
+    measured = robust_depth_at(np.asarray(depth_thw)[valid_t], uv, depth_scale=depth_scale)
+    ok = np.isfinite(measured) & inside & (z > 0)
+    if ok.sum() < 10:  # too few readings to judge (the hand mostly outside the depth range)
+        return
+    ratio = float(np.median(measured[ok] / z[ok]))
+    if max(ratio, 1.0 / ratio) > config.hand_depth_ratio_max:
+        raise RawFormatError(
+            name,
+            file,
+            "keypoints_3d",
+            f"the hand is at {np.median(z[ok]):.3g} m, the depth image reads "
+            f"{np.median(measured[ok]):.3g} m at its keypoints (ratio {ratio:.3g}, at most "
+            f"{config.hand_depth_ratio_max:g} either way): keypoints from another camera, or the wrong "
+            "depth_scale",
+        )
+
+
+def _photometric_change(
+    gray_thw: np.ndarray, frames: np.ndarray, uv_tn2: np.ndarray, vis_tn: np.ndarray
+) -> tuple[float, int]:
+    """Median absolute grey-level change of the tracked points from frame ``t`` to ``t + 1`` (for ``t``
+    in ``frames``, the rows of ``gray_thw`` holding frames ``t`` and ``t + 1``), and the samples used.
+
+    A point tracked correctly keeps its grey level (brightness constancy, what the tracker relies on);
+    coordinates at another resolution land on other pixels in each frame.
+    """
+    from scipy.ndimage import map_coordinates
+
+    h, w = gray_thw.shape[1:]
+    changes = []
+    for i, t in enumerate(frames):
+        a, b = uv_tn2[t], uv_tn2[t + 1]
+        ok = vis_tn[t] & vis_tn[t + 1]
+        ok &= (a[:, 0] >= 0) & (a[:, 0] <= w - 1) & (a[:, 1] >= 0) & (a[:, 1] <= h - 1)
+        ok &= (b[:, 0] >= 0) & (b[:, 0] <= w - 1) & (b[:, 1] >= 0) & (b[:, 1] <= h - 1)
+        if ok.any():
+            ga = map_coordinates(gray_thw[2 * i], [a[ok, 1], a[ok, 0]], order=1)
+            gb = map_coordinates(gray_thw[2 * i + 1], [b[ok, 1], b[ok, 0]], order=1)
+            changes.append(np.abs(ga - gb))
+    if not changes:
+        return float("inf"), 0
+    c = np.concatenate(changes)
+    return float(np.median(c)), len(c)
+
+
+def check_tracks(
+    name: str,
+    file: str,
+    tracks_tn2: np.ndarray,
+    visibility_tn: np.ndarray,
+    camera: PinholeCamera,
+    config: PlausibilityConfig,
+    rgb_thw3: np.ndarray | None = None,
+) -> None:
+    """Refuse tracks computed at another resolution than the video's.
+
+    Two signs: visible points outside the image, and (with ``rgb_thw3``) points whose grey level
+    changes far less along the tracks when read as coordinates of a common smaller or larger size.
+    The message names the probable resolution.
+    """
+    if not config.enabled:
+        return
+    uv_tn2 = np.asarray(tracks_tn2, dtype=np.float64)
+    vis = np.asarray(visibility_tn, dtype=bool)
+    uv = uv_tn2[vis]
+    if len(uv) == 0:
+        return
+    W, H, m = camera.width, camera.height, config.track_margin_px
+    outside = (uv[:, 0] < -m) | (uv[:, 0] > W - 1 + m) | (uv[:, 1] < -m) | (uv[:, 1] > H - 1 + m)
+    share = float(outside.mean())
+    u_max, v_max = float(uv[:, 0].max()), float(uv[:, 1].max())
+    sizes = [
+        (w, h) for w, h in _COMMON_SIZES if (w, h) != (W, H) and u_max <= w - 1 + m and v_max <= h - 1 + m
+    ]
+    change = {}
+    if rgb_thw3 is not None and len(uv_tn2) > 1 and sizes:
+        import cv2
+
+        frames = np.unique(np.linspace(0, len(uv_tn2) - 2, min(32, len(uv_tn2) - 1)).astype(int))
+        gray = np.stack(
+            [
+                cv2.GaussianBlur(
+                    cv2.cvtColor(rgb_thw3[t + k], cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 1.0
+                )
+                for t in frames
+                for k in (0, 1)
+            ]
+        )
+        for size in [(W, H), *sizes]:
+            scale = np.array([W / size[0], H / size[1]])
+            level, n = _photometric_change(gray, frames, uv_tn2 * scale, vis)
+            if n >= config.track_min_samples:
+                change[size] = level
+    guess = min(sizes, key=lambda s: change.get(s, np.inf)) if change else (sizes[0] if sizes else None)
+    what = f"probably {guess[0]}x{guess[1]}" if guess else "larger than any common size"
+    if share > config.track_max_outside:
+        raise RawFormatError(
+            name,
+            file,
+            "tracks",
+            f"{share:.0%} of the visible track points lie outside the {W}x{H} image (they reach "
+            f"u = {u_max:.0f}, v = {v_max:.0f}; at most {config.track_max_outside:.0%} allowed): the tracks "
+            f"were computed at another resolution, {what}",
+        )
+    if (W, H) in change and guess in change:
+        own, best = change[(W, H)], change[guess]
+        if own > config.track_photometric_ratio * max(best, config.track_photometric_floor):
+            raise RawFormatError(
+                name,
+                file,
+                "tracks",
+                f"the tracked points change by {own:.1f} grey levels from frame to frame (median), read "
+                f"as {guess[0]}x{guess[1]} coordinates by {best:.1f} (more than x"
+                f"{config.track_photometric_ratio:g} apart): the tracks were computed at {guess[0]}x"
+                f"{guess[1]}, not on this {W}x{H} video",
+            )
+
+
+def check_camera_motion(
+    name: str,
+    T_marker_cam_board_k44: np.ndarray,
+    T_marker_cam_slam_k44: np.ndarray,
+    scale: float,
+    scale_estimated: bool,
+    config: PlausibilityConfig,
+) -> None:
+    """Refuse a SLAM trajectory whose motion (scale applied) disagrees with the motion the board shows."""
+    if not config.enabled or len(T_marker_cam_board_k44) < 3:
+        return
+
+    def spread(p: np.ndarray) -> float:
+        return float(np.median(np.linalg.norm(p - np.median(p, axis=0), axis=1)))
+
+    board = spread(np.asarray(T_marker_cam_board_k44)[:, :3, 3])
+    slam = spread(np.asarray(T_marker_cam_slam_k44)[:, :3, 3])
+    if board < config.slam_min_motion_m:
+        return
+    ratio = slam / board
+    if max(ratio, 1.0 / max(ratio, 1e-12)) > config.slam_motion_ratio_max:
+        how = "fitted" if scale_estimated else "taken as metric"
+        fix = "its scale fit failed" if scale_estimated else "it is not metric: use --slam-scale estimate"
+        raise RawFormatError(
+            name,
+            "slam",
+            "scale",
+            f"the camera moves {board * 1000:.0f} mm against the board but "
+            f"{slam * 1000:.0f} mm in the SLAM trajectory (x{ratio:.3g}, scale {scale:.4g} {how}; at most "
+            f"x{config.slam_motion_ratio_max:g} either way): {fix}, or the trajectory is another recording's",
+        )
