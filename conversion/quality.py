@@ -143,6 +143,9 @@ class PlausibilityConfig:
     track_photometric_ratio: float = 3.0
     track_photometric_floor: float = 1.0
     track_min_samples: int = 20  # visible point pairs needed for that comparison
+    # ... and the other resolution's change must be below this share of the change at its points held
+    # still (its tracks follow the image's motion; a plain region where nothing changes decides nothing).
+    track_still_ratio: float = 0.5
     # Camera motion in the SLAM trajectory (scale applied) against the motion the board shows: the
     # median distance of the camera positions from their median, over the frames with a board pose.
     slam_motion_ratio_max: float = 1.5  # ratio (or its inverse) above which the trajectory is refused
@@ -233,17 +236,19 @@ def check_hand(
 
 def _photometric_change(
     gray_thw: np.ndarray, frames: np.ndarray, uv_tn2: np.ndarray, vis_tn: np.ndarray
-) -> tuple[float, int]:
+) -> tuple[float, float, int]:
     """Median absolute grey-level change of the tracked points from frame ``t`` to ``t + 1`` (for ``t``
-    in ``frames``, the rows of ``gray_thw`` holding frames ``t`` and ``t + 1``), and the samples used.
+    in ``frames``, the rows of ``gray_thw`` holding frames ``t`` and ``t + 1``), the same at the
+    points' frame-``t`` pixels held still, and the samples used.
 
     A point tracked correctly keeps its grey level (brightness constancy, what the tracker relies on);
-    coordinates at another resolution land on other pixels in each frame.
+    coordinates at another resolution land on other pixels in each frame. Held still, the points show
+    how much the image changes there anyway: on a plain surface both are small.
     """
     from scipy.ndimage import map_coordinates
 
     h, w = gray_thw.shape[1:]
-    changes = []
+    changes, still = [], []
     for i, t in enumerate(frames):
         a, b = uv_tn2[t], uv_tn2[t + 1]
         ok = vis_tn[t] & vis_tn[t + 1]
@@ -252,11 +257,13 @@ def _photometric_change(
         if ok.any():
             ga = map_coordinates(gray_thw[2 * i], [a[ok, 1], a[ok, 0]], order=1)
             gb = map_coordinates(gray_thw[2 * i + 1], [b[ok, 1], b[ok, 0]], order=1)
+            gs = map_coordinates(gray_thw[2 * i + 1], [a[ok, 1], a[ok, 0]], order=1)
             changes.append(np.abs(ga - gb))
+            still.append(np.abs(ga - gs))
     if not changes:
-        return float("inf"), 0
+        return float("inf"), float("inf"), 0
     c = np.concatenate(changes)
-    return float(np.median(c)), len(c)
+    return float(np.median(c)), float(np.median(np.concatenate(still))), len(c)
 
 
 def check_tracks(
@@ -304,10 +311,15 @@ def check_tracks(
         )
         for size in [(W, H), *sizes]:
             scale = np.array([W / size[0], H / size[1]])
-            level, n = _photometric_change(gray, frames, uv_tn2 * scale, vis)
-            if n >= config.track_min_samples:
+            level, level_still, n = _photometric_change(gray, frames, uv_tn2 * scale, vis)
+            # Another size counts only where its tracks explain the image motion (far better than
+            # points held still); the video's own size always counts.
+            if n >= config.track_min_samples and (
+                size == (W, H) or level <= config.track_still_ratio * level_still
+            ):
                 change[size] = level
-    guess = min(sizes, key=lambda s: change.get(s, np.inf)) if change else (sizes[0] if sizes else None)
+    credible = [s for s in sizes if s in change]
+    guess = min(credible, key=change.get) if credible else (sizes[0] if sizes else None)
     what = f"probably {guess[0]}x{guess[1]}" if guess else "larger than any common size"
     if share > config.track_max_outside:
         raise RawFormatError(

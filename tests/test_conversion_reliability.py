@@ -119,6 +119,7 @@ def _dataset_digest(root: Path) -> dict[str, str]:
     return digest
 
 
+@pytest.mark.slow
 def test_sigkill_of_the_converter_ends_its_workers_and_resume_gives_the_same_dataset(template, tmp_path):
     raw = _copy(template, tmp_path / "raw", ["episode_000", "episode_001", "episode_002", "episode_003"])
     out = tmp_path / "out"
@@ -329,6 +330,7 @@ def test_dataset_shape_is_the_majority_and_the_outliers_are_named(template, tmp_
 # ---------------------------------------------------------------------------------------------- 4. processes
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["SIGTERM", "SIGINT"])
 def test_sigterm_and_ctrl_c_stop_cleanly_with_one_line(template, tmp_path, how):
     raw = _copy(template, tmp_path / "raw", ["episode_000", "episode_001", "episode_002", "episode_003"])
