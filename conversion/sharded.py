@@ -39,10 +39,12 @@ from .dataset_writer import (
     ConversionReport,
     DatasetSpec,
     WriterOptions,
+    _choose_spec,
     _error_result,
     _merge,
     _move_into_place,
-    _probe_spec,
+    _output_lock,
+    _probe_all,
     _staging_dir,
     _state,
     convert_to_shard,
@@ -105,7 +107,7 @@ def plan_conversion(
         )
     staging = _staging_dir(root)
     state_path = staging / STAGING_STATE_FILE
-    spec, _ = _probe_spec(episode_dirs)
+    spec = _choose_spec(_probe_all(episode_dirs)[0], writer)  # outliers fail alone in their task
     if not state_path.is_file():  # a new conversion: markers of an earlier one to this root must not count
         for step in ("convert", "merge"):
             shutil.rmtree(logs_dir(root) / step / "completions", ignore_errors=True)
@@ -155,10 +157,15 @@ class ConvertShard:
         self.writer = writer
 
     def __call__(self, data, rank: int = 0, world_size: int = 1):
+        import cv2
+        import datasets
+        import torch
         from datatrove.utils.logging import logger as datatrove_logger
-        from lerobot_egoavflow.conversion.dataset_writer import _quiet_writer_output, _worker_init
+        from lerobot_egoavflow.conversion.dataset_writer import _quiet_writer_output
 
-        _worker_init()
+        torch.set_num_threads(1)  # the task's share of the cores, as in egoavflow-convert's workers
+        cv2.setNumThreads(1)
+        datasets.disable_progress_bars()
         plan = self.plan
         staging = Path(plan.staging)
         board = read_board(plan.raw_dir)
@@ -336,13 +343,16 @@ def convert_sharded_local(
         options = replace(options, threads=min(options.threads, per_worker))
         if writer.encoder_threads is None:
             writer = replace(writer, encoder_threads=per_worker)
-    plan, options, writer = plan_conversion(raw_dir, repo_id, root, options, writer, shards)
-    executor = local_executors(plan, options, writer, workers)
-    executor.run()
-    incomplete = executor.get_incomplete_ranks()
-    if incomplete:
-        raise ConversionError(f"tasks {incomplete} did not finish; rerun the same command to complete them")
-    return merge_shards(plan, push_to_hub=push_to_hub, private=private)
+    with _output_lock(Path(root)):
+        plan, options, writer = plan_conversion(raw_dir, repo_id, root, options, writer, shards)
+        executor = local_executors(plan, options, writer, workers)
+        executor.run()
+        incomplete = executor.get_incomplete_ranks()
+        if incomplete:
+            raise ConversionError(
+                f"tasks {incomplete} did not finish; rerun the same command to complete them"
+            )
+        return merge_shards(plan, push_to_hub=push_to_hub, private=private)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -394,6 +404,9 @@ def main(argv: list[str] | None = None) -> int:
         vcodec=args.vcodec,
         crf=args.crf,
         encoder_threads=args.encoder_threads,
+        fps=args.fps,
+        n_points=args.n_points,
+        image_hw=tuple(args.image_size) if args.image_size is not None else None,
     )
     options = options_from_args(args)
     try:
@@ -426,9 +439,10 @@ def main(argv: list[str] | None = None) -> int:
                 env_command=args.env_command,
                 sbatch_args=sbatch,
             )
-            plan, options, writer = plan_conversion(
-                args.raw_dir, args.repo_id, root, options, writer, args.shards or 64
-            )
+            with _output_lock(Path(root)):
+                plan, options, writer = plan_conversion(
+                    args.raw_dir, args.repo_id, root, options, writer, args.shards or 64
+                )
             _, merge = slurm_executors(plan, options, writer, slurm, args.push_to_hub, args.private or None)
             merge.run()  # submits the conversion array job, then the merge job after it
             print(
