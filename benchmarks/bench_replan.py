@@ -246,7 +246,7 @@ def bench_full_replan(args, device) -> None:
                     view_sampling=mode,
                     num_candidates=args.candidates,
                     num_inference_steps=args.steps,
-                    reward_margin_perturbations=args.perturb,
+                    reward=RewardConfig(n_perturb=args.perturb),
                 )
                 policy = make_policy(cfg, ds_meta=meta).eval()
                 policy.set_scene_mesh(scene)

@@ -88,6 +88,8 @@ def write_fixture() -> None:
     from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
     from policy_dataset import make_policy_dataset
 
+    from lerobot_egoavflow.planning.reward_config import RewardConfig
+
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "dataset"
@@ -101,7 +103,7 @@ def write_fixture() -> None:
             n_action_steps=4,
             num_inference_steps=3,
             num_candidates=3,
-            reward_margin_perturbations=2,
+            reward=RewardConfig(n_perturb=2),
             camera_fx=29.4,
             camera_fy=29.3,
             camera_cx=15.8,

@@ -7,9 +7,11 @@ SVDD against a known scene mesh, and SVDD against the TSDF fused from depth imag
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
-from checkpoint_fixture import EXPECTED, SCENARIOS, load, rollout
+from checkpoint_fixture import EXPECTED, FIXTURE_DIR, SCENARIOS, load, rollout
 
 pytestmark = pytest.mark.usefixtures("single_thread")
 
@@ -27,3 +29,20 @@ def test_saved_checkpoint_acts_as_recorded(fixture_policy, scenario):
     actions = rollout(policy, pre, post, scenario)
     assert actions.shape == expected.shape
     np.testing.assert_allclose(actions, expected, rtol=0, atol=1e-5)
+
+
+def test_configs_with_flat_reward_keys_load_into_the_reward_group(tmp_path):
+    from lerobot.configs import PreTrainedConfig
+    from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+
+    from lerobot_egoavflow.planning.visibility_reward import RewardConfig
+
+    raw = json.loads((FIXTURE_DIR / "config.json").read_text())
+    assert raw["reward_margin_perturbations"] == 2 and "reward" not in raw  # the older layout
+    cfg = PreTrainedConfig.from_pretrained(FIXTURE_DIR, cli_overrides=["--reward.lambda_close=0.7"])
+    assert isinstance(cfg, EgoAVFlowConfig) and cfg.reward == RewardConfig(n_perturb=2, lambda_close=0.7)
+    cfg.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert not any(key.startswith("reward_") for key in saved)
+    assert saved["reward"]["n_perturb"] == 2 and saved["reward"]["lambda_close"] == 0.7
+    assert PreTrainedConfig.from_pretrained(tmp_path) == cfg

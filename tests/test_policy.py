@@ -438,7 +438,7 @@ def test_svdd_mode_prefers_high_reward_viewpoints_and_keeps_candidates():
             )
             torch.manual_seed(seed)
             policy = EgoAVFlowPolicy(cfg).eval()
-            policy.view_reward_builder = _target_reward(target)
+            policy.planner.reward_builder = _target_reward(target)
             batch = training_batch(cfg, batch_size=2, seed=seed)
             policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(seed))
             cams = policy.last_plan.viewpoints.double().numpy()
@@ -463,7 +463,7 @@ def test_settings_changed_on_a_policy_reach_its_ema_weights():
     policy = EgoAVFlowPolicy(cfg)
     policy.update()  # the EMA weights now serve inference
     policy.eval()
-    policy.view_reward_builder = _target_reward(np.array([0.5, 0.5, 0.5]))
+    policy.planner.reward_builder = _target_reward(np.array([0.5, 0.5, 0.5]))
     policy.config.num_candidates = 3
     policy.predict_action_chunk(training_batch(cfg, batch_size=2), generator=torch.Generator().manual_seed(0))
     assert policy.last_plan.candidates.shape[:3] == (cfg.num_inference_steps, 2, 3)
@@ -473,7 +473,7 @@ def test_svdd_inpaints_the_current_camera_pose():
     pytest.importorskip("lerobot_egoavflow.planning.svdd_sampler")
     cfg = features_config(num_candidates=3)
     policy = EgoAVFlowPolicy(cfg).eval()
-    policy.view_reward_builder = _target_reward(np.zeros(3))
+    policy.planner.reward_builder = _target_reward(np.zeros(3))
     batch = training_batch(cfg, batch_size=2)
     policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
     current = policy.stats.unnormalize(batch[CAMERA_POSE][:, cfg.n_obs_steps - 1], CAMERA_POSE)
@@ -537,7 +537,7 @@ def test_save_and_load_round_trip_gives_identical_actions(dataset_root, tmp_path
     pre2, post2 = make_pre_post_processors(loaded.config, pretrained_path=str(tmp_path / "model"))
     policy.eval()
     for p in (policy, loaded):
-        p.view_reward_builder = _target_reward(np.array([0.0, -0.5, -0.5]))
+        p.planner.reward_builder = _target_reward(np.array([0.0, -0.5, -0.5]))
     raw = torch.utils.data.default_collate([dataset[i] for i in (3, 44)])
     a = post(policy.predict_action_chunk(pre(dict(raw)), generator=torch.Generator().manual_seed(7)))
     b = post2(loaded.predict_action_chunk(pre2(dict(raw)), generator=torch.Generator().manual_seed(7)))
@@ -600,19 +600,19 @@ def test_svdd_replans_reuse_the_scene_bvh_and_warm_start_ik(dataset_root):
     policy, pre, dataset = svdd_policy_over_a_board(dataset_root)
     batch = pre(torch.utils.data.default_collate([dataset[i] for i in (5, 60)]))
     policy.predict_action_chunk(dict(batch), generator=torch.Generator().manual_seed(0))
-    scenes = [reward._scene for reward in policy._view_rewards]
+    scenes = [reward._scene for reward in policy.planner._rewards]
     assert len(scenes) == 2 and all(scene is not None for scene in scenes)
-    first_solutions = [q.copy() for _, q in policy._ik_warm_start]
+    first_solutions = [q.copy() for _, q in policy.planner._ik_warm_start]
     starts = []
-    original = policy._kinematics.inverse
+    original = policy.planner._kinematics.inverse
 
     def spy(goals, q_init_bd=None, **kwargs):
         starts.append(q_init_bd)
         return original(goals, q_init_bd=q_init_bd, **kwargs)
 
-    policy._kinematics.inverse = spy
+    policy.planner._kinematics.inverse = spy
     policy.predict_action_chunk(dict(batch), generator=torch.Generator().manual_seed(0))
-    assert [reward._scene for reward in policy._view_rewards] == scenes  # same objects: not rebuilt
+    assert [reward._scene for reward in policy.planner._rewards] == scenes  # same objects: not rebuilt
     # The same plan again: every goal starts from its own previous solution.
     assert len(starts) == 2
     for q_init, q_first in zip(starts, first_solutions, strict=True):
@@ -630,7 +630,9 @@ def test_svdd_plans_do_not_depend_on_the_episodes_before(dataset_root):
         policy.predict_action_chunk(dict(b), generator=torch.Generator().manual_seed(seed))
         # The arm's IK solutions along the plan (the robot mesh the reward casts against), then the
         # candidates' rewards at every denoising step.
-        return [q.copy() for _, q in policy._ik_warm_start], policy.last_plan.candidate_rewards.clone()
+        return [
+            q.copy() for _, q in policy.planner._ik_warm_start
+        ], policy.last_plan.candidate_rewards.clone()
 
     policy.reset()
     first_q, first_rewards = plan_of(batch)

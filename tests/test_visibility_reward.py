@@ -456,3 +456,38 @@ def test_fused_pass_reproduces_the_term_functions_exactly():
         np.testing.assert_array_equal(terms["close"], r_close(v[..., :3], q, close_mode, config.close_peak))
         np.testing.assert_array_equal(terms["safe"], r_safe(v[..., :3], gripper[:, :3], config.sigma_safe))
         assert 0 < terms["vis"].mean() < 1
+
+
+def test_view_planner_scores_as_one_visibility_reward_per_element_and_keeps_the_scene_bvh():
+    from lerobot_egoavflow.planning.view_planner import ViewPlanner
+
+    rng = np.random.default_rng(3)
+    T, N, M = 4, 6, 5
+    q_btn3 = rng.uniform(-0.1, 0.1, (2, T, N, 3))
+    gripper_bt10 = np.zeros((2, T, 10))
+    gripper_bt10[..., :3] = rng.uniform(-0.2, 0.2, (2, T, 3))
+    poses = np.stack(
+        [
+            look_at(np.array([0.3 * np.cos(a), 0.3 * np.sin(a), -0.4]), np.zeros(3))
+            for a in np.linspace(0, 3, M)
+        ]
+    )
+    cameras_bmt9 = np.broadcast_to(camera_pose9_from_transform(poses)[None, :, None], (2, M, T, 9)).copy()
+    board = trimesh.creation.box([0.1, 0.1, 0.01], transform=make_transform(np.eye(3), [0.05, 0.0, -0.15]))
+    config = RewardConfig(n_perturb=2)
+    planner = ViewPlanner(CAMERA, config, use_robot_mesh=False)
+    planner.set_scene_mesh(board)
+    rewards, terms = planner.reward(q_btn3, gripper_bt10)(cameras_bmt9)
+    for b in range(2):
+        reference = VisibilityReward(CAMERA, config)
+        reference.prepare(q_btn3[b], gripper_bt10[b], scene_mesh=board)
+        expected, expected_terms = reference(cameras_bmt9[b])
+        np.testing.assert_array_equal(rewards[b], expected)
+        np.testing.assert_array_equal(terms["vis"][b], expected_terms["vis"])
+    assert 0 < terms["vis"].min() < terms["vis"].max() <= 1  # the board hides some points from some poses
+    scenes = [reward._scene for reward in planner._rewards]
+    planner.reward(q_btn3, gripper_bt10)
+    assert [reward._scene for reward in planner._rewards] == scenes  # same mesh: BVH kept
+    config.lambda_close = 0.9  # a changed parameter makes new rewards
+    planner.reward(q_btn3, gripper_bt10)
+    assert planner._rewards[0].config.lambda_close == 0.9

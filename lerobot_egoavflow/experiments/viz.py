@@ -145,7 +145,7 @@ def planned_visibility(
     (no robot mesh), computed by the policy's reward code (:class:`VisibilityReward`)."""
     from lerobot_egoavflow.planning.visibility_reward import RewardConfig, VisibilityReward
 
-    reward = VisibilityReward(policy.camera, RewardConfig(margin_px=policy.config.reward_margin_px))
+    reward = VisibilityReward(policy.camera, RewardConfig(margin_px=policy.config.reward.margin_px))
     reward.prepare(
         plan.future_flow[b, :, :, :3].double().numpy(),
         plan.actions[b, :, :10].double().numpy(),

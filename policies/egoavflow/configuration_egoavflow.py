@@ -14,11 +14,15 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any
 
+import draccus
+from draccus.parsers.decoding import decode_dataclass
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
 from lerobot_egoavflow.features import ACTION, ACTION_DIM, CAMERA_POSE, DEPTH, FLOW, STATE
+from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.pose_vector import CAMERA_POSE_DIM, GRIPPER_POSE_DIM
+from lerobot_egoavflow.planning.reward_config import RewardConfig
 
 logger = logging.getLogger(__name__)
 
@@ -87,20 +91,10 @@ class EgoAVFlowConfig(PreTrainedConfig):
     svdd_alpha: float = 0.0  # SVDD temperature; 0 selects the best candidate (argmax)
     inpaint_first_pose: bool = True  # SVDD re-imposes the current camera pose as the first step
 
-    # Visibility-aware reward (paper IV-B), metres and radians.
-    reward_lambda_close: float = 0.5  # lambda_c, weight of R_close
-    reward_lambda_margin: float = 0.1  # lambda_m, weight of R_marg
-    reward_lambda_safe: float = 1.0  # lambda_s, weight of R_safe (in [-1, 0])
-    reward_close_mode: str = "paper"  # R_close: "paper" exp(-d) or "peak" exp(-|d - peak|) (public code)
-    reward_close_peak: float = 0.3  # preferred camera-to-point distance of the "peak" mode
-    reward_margin_perturbations: int = 5  # J, perturbed viewpoints of R_marg
-    reward_sigma_pos: float = 0.02  # sigma_pos of the R_marg perturbations
-    reward_sigma_rot: float = 0.05  # sigma_rot of the R_marg perturbations
-    reward_lambda_var: float = 0.1  # lambda_var of R_marg
-    reward_margin_px: float = 3.0  # a visible point projects at least this far inside the image border
-    reward_sigma_safe: float = 0.1  # sigma_safe of R_safe
+    # Visibility-aware reward (paper IV-B): weights, R_marg's perturbations, R_safe's scale.
+    reward: RewardConfig = field(default_factory=RewardConfig)  # --policy.reward.lambda_close=... etc.
 
-    # Egocentric camera intrinsics (RealSense D435 colour, 640 x 480).
+    # Egocentric camera intrinsics (RealSense D435 colour, 640 x 480): the reward's camera (reward_camera).
     camera_fx: float = 587.91  # focal length x, pixels
     camera_fy: float = 586.79  # focal length y, pixels
     camera_cx: float = 335.57  # principal point x, pixels
@@ -163,8 +157,6 @@ class EgoAVFlowConfig(PreTrainedConfig):
             )
         if self.view_sampling not in ("svdd", "prior"):
             errors.append(f"view_sampling must be 'svdd' or 'prior', got {self.view_sampling!r}")
-        if self.reward_close_mode not in ("paper", "peak"):
-            errors.append(f"reward_close_mode must be 'paper' or 'peak', got {self.reward_close_mode!r}")
         if self.num_candidates < 1 or self.num_inference_steps < 1:
             errors.append("num_candidates and num_inference_steps must be positive")
         if self.T_marker_robot_base is not None and (
@@ -173,6 +165,17 @@ class EgoAVFlowConfig(PreTrainedConfig):
             errors.append("T_marker_robot_base must be a 4x4 matrix (list of 4 rows of 4)")
         if errors:
             raise ValueError("EgoAVFlowConfig: " + "; ".join(errors))
+
+    def reward_camera(self) -> PinholeCamera:
+        """The intrinsics the visibility reward projects with and depth frames are fused with."""
+        return PinholeCamera(
+            self.camera_fx,
+            self.camera_fy,
+            self.camera_cx,
+            self.camera_cy,
+            self.camera_width,
+            self.camera_height,
+        )
 
     @property
     def n_points(self) -> int:
@@ -233,6 +236,39 @@ class EgoAVFlowConfig(PreTrainedConfig):
 
     def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
         return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+
+
+# The reward's parameters as configs saved before they were grouped in ``reward`` name them.
+FLAT_REWARD_KEYS = {
+    "reward_lambda_close": "lambda_close",
+    "reward_lambda_margin": "lambda_margin",
+    "reward_lambda_safe": "lambda_safe",
+    "reward_close_mode": "close_mode",
+    "reward_close_peak": "close_peak",
+    "reward_margin_perturbations": "n_perturb",
+    "reward_sigma_pos": "sigma_pos",
+    "reward_sigma_rot": "sigma_rot",
+    "reward_lambda_var": "lambda_var",
+    "reward_margin_px": "margin_px",
+    "reward_sigma_safe": "sigma_safe",
+}
+
+
+def _decode_config(raw: Any, path: tuple[str, ...] = ()) -> EgoAVFlowConfig:
+    """Decode a saved config (``config.json``), reading the flat ``reward_*`` keys of older ones."""
+    if isinstance(raw, dict) and any(key in raw for key in FLAT_REWARD_KEYS):
+        raw = dict(raw)
+        reward = dict(raw.get("reward") or {})
+        for old, new in FLAT_REWARD_KEYS.items():
+            if old in raw:
+                reward.setdefault(new, raw.pop(old))
+        raw["reward"] = reward
+    return decode_dataclass(EgoAVFlowConfig, raw, path)
+
+
+# draccus decodes a config through this function wherever it is parsed as an EgoAVFlowConfig
+# (PreTrainedConfig.from_pretrained, --policy.path).
+draccus.decode.register(EgoAVFlowConfig, _decode_config)
 
 
 def drop_unused_video_features(dataset: Any) -> list[str]:

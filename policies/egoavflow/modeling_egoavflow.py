@@ -37,9 +37,8 @@ from lerobot_egoavflow.geometry.pose_vector import (
     CAMERA_POSE_DIM,
     GRIPPER_POSE_DIM,
     camera_pose9_to_transform,
-    gripper_pose10_to_transform,
 )
-from lerobot_egoavflow.geometry.se3 import invert_transform
+from lerobot_egoavflow.planning.view_planner import ViewPlanner, ViewScore
 
 from .configuration_egoavflow import EgoAVFlowConfig
 from .flow_model import FlowModel
@@ -51,13 +50,6 @@ logger = logging.getLogger(__name__)
 
 GRIPPER_COMMAND = GRIPPER_POSE_DIM - 1  # channel of the open / closed command in p_t (never relative)
 OBSERVATION_KEYS = (STATE, FLOW, CAMERA_POSE)
-
-# Builds the reward of one replan from the predicted query points (B, T, N, 3) and gripper poses
-# (B, T, 10), in metres; the returned callable scores camera trajectories (B, M, T, 9) -> (B, M) and
-# returns its terms {name: (B, M)}.
-RewardBuilder = Callable[
-    [np.ndarray, np.ndarray], Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
-]
 
 
 @dataclass
@@ -168,15 +160,9 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             },
             egoavflow_normalization_stats(dataset_stats, config.min_std),
         )
-        # Inference-time collaborators, replaceable for tests and other setups. None selects the
-        # paper's: VisibilityReward (IV-B) and lerobot_egoavflow.planning.svdd_sampler.svdd_sample.
-        self.view_reward_builder: RewardBuilder | None = None
-        self.svdd_sampler: Callable[..., Any] | None = None
-        self.scene_mesh = None  # trimesh.Trimesh of the static scene, marker frame (see set_scene_mesh)
+        # The view search's scene, robot mesh and reward (its reward_builder and sampler replaceable).
+        self.planner = ViewPlanner(**self._planner_settings())
         self.last_plan: EgoAVFlowPlan | None = None
-        self._kinematics = None
-        self._view_rewards: list[Any] = []  # VisibilityReward per batch element, kept across replans
-        self._view_rewards_config = None  # (RewardConfig, PinholeCamera) they were made with
         self.reset()
 
     # ------------------------------------------------------------------ LeRobot interface
@@ -187,9 +173,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         """Clear the observation history, the action queue and per-episode scene state."""
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in OBSERVATION_KEYS}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
-        self._tsdf: list[Any] = []
-        self._tsdf_mesh: list[tuple[int, Any] | None] = []  # (frames fused, mesh) last extracted
-        self._ik_warm_start: list[tuple[np.ndarray, np.ndarray] | None] = []
+        self.planner.reset()
 
     def update(self) -> None:
         """Update the EMA weights; ``lerobot-train`` calls this after every optimizer step."""
@@ -262,7 +246,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                 current = self.stats.unnormalize(view[:, -1], CAMERA_POSE)
                 inpaint = self.stats.normalize(current, ACTION, ACTION_CAMERA) - camera_offset
             svdd = models["view"].sample_svdd(
-                view_conditions, reward_fn, inpaint, generator, self.svdd_sampler
+                view_conditions, reward_fn, inpaint, generator, self.planner.sample
             )
             camera = svdd.x0 + camera_offset[:, None]
         actions = torch.cat([gripper, camera], dim=-1)
@@ -290,34 +274,16 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
     def set_scene_mesh(self, mesh: Any | None) -> None:
         """Use a known static scene mesh (``trimesh.Trimesh``, marker frame) in the visibility reward,
         e.g. the simulation's ground truth; ``None`` falls back to ``scene_mesh_path``, then the TSDF."""
-        self.scene_mesh = mesh
+        self.planner.set_scene_mesh(mesh)
 
     def current_scene_mesh(self, index: int = 0) -> Any | None:
-        """The scene occluders of batch element ``index``: the set mesh, ``config.scene_mesh_path``, the
-        TSDF fused from ``observation.images.depth``, or None (robot mesh only)."""
-        if self.scene_mesh is None and self.config.scene_mesh_path:
-            import trimesh
-
-            self.scene_mesh = trimesh.load(self.config.scene_mesh_path, force="mesh")
-        if self.scene_mesh is not None:
-            return self.scene_mesh
-        if index < len(self._tsdf) and self._tsdf[index].num_frames > 0:
-            # Extract once per fused frame count: unchanged TSDF, same mesh object, BVH kept by the reward.
-            while len(self._tsdf_mesh) <= index:
-                self._tsdf_mesh.append(None)
-            frames = self._tsdf[index].num_frames
-            cached = self._tsdf_mesh[index]
-            if cached is None or cached[0] != frames:
-                self._tsdf_mesh[index] = cached = (frames, self._tsdf[index].extract_mesh())
-            return cached[1]
-        return None
+        """The scene occluders of batch element ``index`` (:meth:`ViewPlanner.current_scene_mesh`)."""
+        return self._view_planner().current_scene_mesh(index)
 
     @property
     def camera(self) -> PinholeCamera:
-        cfg = self.config
-        return PinholeCamera(
-            cfg.camera_fx, cfg.camera_fy, cfg.camera_cx, cfg.camera_cy, cfg.camera_width, cfg.camera_height
-        )
+        """The reward's camera, ``config.reward_camera()``."""
+        return self.config.reward_camera()
 
     # ------------------------------------------------------------------ internals
     def _check_training_batch(self, batch: dict[str, Tensor]) -> None:
@@ -340,6 +306,24 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                 "EgoAVFlowPolicy.forward: " + "; ".join(problems) + ". Build the dataset with the config's "
                 "delta timestamps (lerobot.datasets.factory.resolve_delta_timestamps)."
             )
+
+    def _planner_settings(self) -> dict[str, Any]:
+        cfg = self.config
+        return {
+            "camera": cfg.reward_camera(),
+            "reward_config": cfg.reward,
+            "robot": cfg.robot,
+            "T_marker_robot_base": cfg.T_marker_robot_base,
+            "use_robot_mesh": cfg.use_robot_mesh,
+            "scene_mesh_path": cfg.scene_mesh_path,
+            "tsdf_voxel_size": cfg.tsdf_voxel_size,
+        }
+
+    def _view_planner(self) -> ViewPlanner:
+        """The planner with the config's current settings: one changed on a loaded policy takes effect."""
+        for name, value in self._planner_settings().items():
+            setattr(self.planner, name, value)
+        return self.planner
 
     def _inference_models(self) -> nn.ModuleDict:
         if self.ema is not None and int(self.ema.n_averaged) > 0:
@@ -385,13 +369,14 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
 
     def _model_space_reward(
         self, future_flow_btn4: Tensor, gripper_bt10: Tensor, camera_offset_b9: Tensor
-    ) -> tuple[Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]], Callable[[Tensor], Tensor]]:
+    ) -> tuple[ViewScore, Callable[[Tensor], Tensor]]:
         """The replan's reward in metres, and SVDD's reward on pi_v's model space: candidates
         ``(B, M, T, 9)`` -> rewards ``(B, M)``."""
         flow_m = self.stats.unnormalize(future_flow_btn4, FLOW)
         gripper_m = self.stats.unnormalize(gripper_bt10, ACTION, ACTION_GRIPPER)
-        builder = self.view_reward_builder or self._visibility_reward
-        score = builder(flow_m[..., :FLOW_INDICATOR].double().cpu().numpy(), gripper_m.double().cpu().numpy())
+        score = self._view_planner().reward(
+            flow_m[..., :FLOW_INDICATOR].double().cpu().numpy(), gripper_m.double().cpu().numpy()
+        )
         offset = camera_offset_b9[:, None, None]
 
         def reward_fn(x0hat_bmt9: Tensor) -> Tensor:
@@ -401,101 +386,20 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
 
         return score, reward_fn
 
-    def _visibility_reward(
-        self, query_points_btn3: np.ndarray, gripper_bt10: np.ndarray
-    ) -> Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]:
-        """The paper's reward (:mod:`lerobot_egoavflow.planning.visibility_reward`), one per batch element."""
-        from lerobot_egoavflow.planning.visibility_reward import RewardConfig, VisibilityReward
-
-        cfg = self.config
-        reward_config = RewardConfig(
-            lambda_close=cfg.reward_lambda_close,
-            lambda_margin=cfg.reward_lambda_margin,
-            lambda_safe=cfg.reward_lambda_safe,
-            close_mode=cfg.reward_close_mode,
-            close_peak=cfg.reward_close_peak,
-            n_perturb=cfg.reward_margin_perturbations,
-            sigma_pos=cfg.reward_sigma_pos,
-            sigma_rot=cfg.reward_sigma_rot,
-            lambda_var=cfg.reward_lambda_var,
-            sigma_safe=cfg.reward_sigma_safe,
-            margin_px=cfg.reward_margin_px,
-        )
-        # One VisibilityReward per batch element, kept across replans: it keeps the scene's BVH while the
-        # same unchanged mesh is passed, so only the robot's (one small build) is redone per replan.
-        camera = self.camera
-        if self._view_rewards_config != (reward_config, camera):
-            self._view_rewards, self._view_rewards_config = [], (reward_config, camera)
-        while len(self._view_rewards) < len(query_points_btn3):
-            self._view_rewards.append(VisibilityReward(camera, reward_config))
-        rewards = self._view_rewards[: len(query_points_btn3)]
-        for b, reward in enumerate(rewards):
-            vertices, faces = self._robot_mesh(gripper_bt10[b], b)
-            reward.prepare(query_points_btn3[b], gripper_bt10[b], vertices, faces, self.current_scene_mesh(b))
-
-        def score(camera_bmt9: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-            per_batch = [reward(camera_mt9) for reward, camera_mt9 in zip(rewards, camera_bmt9, strict=True)]
-            terms = {k: np.stack([t[k] for _, t in per_batch]) for k in per_batch[0][1]}
-            return np.stack([r for r, _ in per_batch]), terms
-
-        return score
-
-    def _robot_mesh(self, gripper_t10: np.ndarray, index: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The arm posed by IK at each predicted gripper pose: vertices ``(T, V, 3)`` (marker frame), faces"""
-        if not self.config.use_robot_mesh:
-            return None, None
-        from lerobot_egoavflow.robots import RobotKinematics, get_robot_config
-
-        robot = get_robot_config(self.config.robot)
-        if self._kinematics is None:
-            self._kinematics = RobotKinematics(robot)
-        T_marker_base = (
-            np.asarray(self.config.T_marker_robot_base, dtype=np.float64)
-            if self.config.T_marker_robot_base is not None
-            else robot.T_marker_base
-        )
-        T_marker_tool, command = gripper_pose10_to_transform(gripper_t10)
-        T_base_tool = invert_transform(T_marker_base) @ T_marker_tool
-        while len(self._ik_warm_start) <= index:
-            self._ik_warm_start.append(None)
-        warm = self._ik_warm_start[index]
-        q_init = None
-        if warm is not None:
-            # Each goal starts from the previous replan's solution for the goal nearest to it: the same
-            # future time shifted by the executed steps in a control loop (or the same goal when the
-            # plan is unchanged), so round one of the solve usually converges from the warm start alone.
-            previous_pos_t3, previous_q_td = warm
-            gap = np.linalg.norm(T_base_tool[:, None, :3, 3] - previous_pos_t3[None], axis=-1)
-            q_init = previous_q_td[np.argmin(gap, axis=1)]
-        # Restarts from the configured seed at every replan, so a plan's robot mesh (and with it its
-        # reward) depends on the replan's inputs, not on the episodes run before it.
-        rng = np.random.default_rng(self._kinematics.ik_config.seed)
-        ik = self._kinematics.inverse(T_base_tool, q_init_bd=q_init, rng=rng)
-        self._ik_warm_start[index] = (T_base_tool[:, :3, 3], ik.q)
-        fingers = robot.finger_position(command) if robot.gripper_range is not None else None
-        return self._kinematics.posed_vertices(ik.q, T_marker_base, fingers), self._kinematics.faces
-
     def _observe_depth(self, batch: dict[str, Tensor]) -> None:
-        """Fuse ``observation.images.depth`` (metres) into a TSDF per batch element, unless a mesh is set."""
+        """Fuse ``observation.images.depth`` (metres) into the planner's TSDF, unless a mesh is known."""
         if DEPTH not in batch or CAMERA_POSE not in batch or self.config.view_sampling != "svdd":
             return
-        if self.scene_mesh is not None or self.config.scene_mesh_path:
+        planner = self._view_planner()
+        if not planner.fuses_depth:
             return
-        from lerobot_egoavflow.planning.scene_reconstruction import TSDFVolume
-
         depth = batch[DEPTH].detach().float().cpu()  # (B, 1, H, W), (B, H, W, 1) or (B, H, W)
         if depth.ndim == 4:
             depth = depth[:, 0] if depth.shape[1] == 1 else depth[..., 0]
         T_marker_cam = camera_pose9_to_transform(
             self.stats.unnormalize(batch[CAMERA_POSE], CAMERA_POSE).double().cpu().numpy()
         )
-        camera = self.camera
-        if depth.shape[-1] != camera.width:
-            camera = camera.scaled(depth.shape[-1] / camera.width)
-        while len(self._tsdf) < depth.shape[0]:
-            self._tsdf.append(TSDFVolume(voxel_size=self.config.tsdf_voxel_size))
-        for b in range(depth.shape[0]):
-            self._tsdf[b].integrate(depth[b].numpy(), camera, T_marker_cam[b])
+        planner.observe_depth(depth.numpy(), T_marker_cam)
 
     def _make_plan(
         self, actions: Tensor, future_flow: Tensor, svdd: Any | None, camera_offset: Tensor
