@@ -50,6 +50,7 @@ logger = logging.getLogger(__name__)
 
 GRIPPER_COMMAND = GRIPPER_POSE_DIM - 1  # channel of the open / closed command in p_t (never relative)
 OBSERVATION_KEYS = (STATE, FLOW, CAMERA_POSE)
+_REAL_DTYPES = (torch.bool, torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
 
 
 @dataclass
@@ -225,7 +226,9 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         ``select_action`` filled it, else the step is repeated).
         """
         cfg = self.config
-        state, flow, view = self._observation_history(batch)
+        state, flow, view = self._observation_history(
+            self._checked_observation(batch, "predict_action_chunk")
+        )
         models = self._inference_models()
         gripper_offset, camera_offset = self._relative_offsets(state[:, -1], view[:, -1])
 
@@ -259,7 +262,12 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
-        """The next action ``(B, 19)``; replans every ``n_action_steps`` calls from the queued history."""
+        """The next action ``(B, 19)``; replans every ``n_action_steps`` calls from the queued history.
+
+        ``batch`` is one normalised step, ``(B, ...)`` or unbatched; the batch size stays the same
+        until :meth:`reset`.
+        """
+        batch = self._checked_observation(batch, "select_action", history=False)
         self._observe_depth(batch)
         self._queues = populate_queues(
             self._queues, {k: v for k, v in batch.items() if k in OBSERVATION_KEYS}
@@ -330,13 +338,92 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             return self.ema.module
         return self.models
 
-    def _observation_history(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
-        """``(state (B, h, 10), flow (B, h, N, 4), view (B, h, 9))`` from a batch or the queues."""
-        h = self.config.n_obs_steps
-        single_step_ndim = {STATE: 2, FLOW: 3, CAMERA_POSE: 2}
+    def _checked_observation(
+        self, batch: dict[str, Any], caller: str, history: bool = True
+    ) -> dict[str, Any]:
+        """``batch`` with its observations as the models' dtype and device, each with a batch axis.
+
+        Raises one ``ValueError`` naming the key and the fix for: a missing observation, a shape other
+        than the trained features' (one step ``(B, *shape)``, or with ``history`` a window
+        ``(B, S >= n_obs_steps, *shape)``), unequal batch sizes, NaN or inf values, and a batch size
+        other than the queued history's (before :meth:`reset`). Unbatched observations get a batch
+        axis of 1, as LeRobot's ``AddBatchDimensionProcessorStep`` gives ``observation.state``.
+        """
+        where = f"EgoAVFlowPolicy.{caller}"
         missing = [key for key in OBSERVATION_KEYS if key not in batch]
         if missing:
-            raise ValueError(f"EgoAVFlowPolicy: the observation lacks {missing}")
+            raise ValueError(
+                f"{where}: the observation lacks {missing} (it has {sorted(batch)}); the policy reads "
+                f"{list(OBSERVATION_KEYS)}, normalised by its preprocessor"
+            )
+        parameter = next(self.models.parameters())
+        h = self.config.n_obs_steps
+        out = dict(batch)
+        sizes: dict[str, int] = {}
+        single_step = False
+        for key in (*OBSERVATION_KEYS, DEPTH):
+            if key not in batch:
+                continue
+            x = batch[key]
+            try:
+                x = torch.as_tensor(x)
+            except (TypeError, ValueError, RuntimeError) as e:
+                raise ValueError(
+                    f"{where}: '{key}' is a {type(x).__name__}, not a numeric array ({e})"
+                ) from e
+            if x.is_complex() or not (x.is_floating_point() or x.dtype in _REAL_DTYPES):
+                raise ValueError(f"{where}: '{key}' has dtype {x.dtype}, expected a real number type")
+            given = tuple(x.shape)
+            if key == DEPTH:  # (B, 1, H, W), (B, H, W, 1), (B, H, W) or an unbatched (H, W)
+                if x.ndim == 2:
+                    x = x[None]
+                if x.ndim not in (3, 4):
+                    raise ValueError(
+                        f"{where}: '{key}' has shape {given}, expected (B, H, W) or (B, 1, H, W)"
+                    )
+            else:
+                step = tuple(self.config.input_features[key].shape)
+                if x.ndim == len(step):  # unbatched
+                    x = x[None]
+                window = x.ndim == len(step) + 2
+                if tuple(x.shape[x.ndim - len(step) :]) != step or not (
+                    x.ndim == len(step) + 1 or (history and window and x.shape[1] >= h)
+                ):
+                    expected = f"(B, {', '.join(map(str, step))})"
+                    if history:
+                        expected += f" or (B, S >= {h}, {', '.join(map(str, step))})"
+                    hint = ""
+                    if key == FLOW and x.ndim >= 2 and x.shape[-2] != step[0]:
+                        hint = f"; the policy was trained with N = {step[0]} query points, not {x.shape[-2]}"
+                    raise ValueError(f"{where}: '{key}' has shape {given}, expected {expected}{hint}")
+                single_step = single_step or not window
+                finite = torch.isfinite(x)
+                if not bool(finite.all()):
+                    first = tuple(int(i) for i in torch.nonzero(~finite)[0])
+                    if len(given) < x.ndim:
+                        first = first[1:]
+                    raise ValueError(
+                        f"{where}: '{key}' holds {int((~finite).sum())} NaN or inf values, the first at "
+                        f"index {first} of its shape {given}; the policy refuses them (they would make "
+                        "every action NaN): repair or drop the observation"
+                    )
+            sizes[key] = x.shape[0]
+            out[key] = x.to(device=parameter.device, dtype=parameter.dtype)
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"{where}: the observations' batch sizes differ: {sizes}")
+        queued = self._queues[STATE]
+        size = sizes[STATE]
+        if single_step and queued and queued[-1].shape[0] != size:
+            raise ValueError(
+                f"{where}: a batch of {size} after batches of {queued[-1].shape[0]}: the queued history "
+                "and actions belong to the earlier batch; call policy.reset() before changing the batch size"
+            )
+        return out
+
+    def _observation_history(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """``(state (B, h, 10), flow (B, h, N, 4), view (B, h, 9))`` from a checked batch or the queues."""
+        h = self.config.n_obs_steps
+        single_step_ndim = {STATE: 2, FLOW: 3, CAMERA_POSE: 2}
         out = []
         for key in OBSERVATION_KEYS:
             x = batch[key]
@@ -347,10 +434,8 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                     if len(queue) == h
                     else x[:, None].expand(-1, h, *x.shape[1:])
                 )
-            elif x.ndim == single_step_ndim[key] + 1 and x.shape[1] >= h:
-                x = x[:, :h]
             else:
-                raise ValueError(f"EgoAVFlowPolicy: '{key}' has shape {tuple(x.shape)}")
+                x = x[:, :h]
             out.append(x)
         return out[0], out[1], out[2]
 
