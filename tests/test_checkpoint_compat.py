@@ -34,6 +34,7 @@ def test_saved_checkpoint_acts_as_recorded(fixture_policy, scenario):
 def test_configs_with_flat_reward_keys_load_into_the_reward_group(tmp_path):
     from lerobot.configs import PreTrainedConfig
     from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+    from lerobot_egoavflow.policies.egoavflow.configuration_egoavflow import FLAT_REWARD_KEYS
 
     from lerobot_egoavflow.planning.visibility_reward import RewardConfig
 
@@ -43,6 +44,6 @@ def test_configs_with_flat_reward_keys_load_into_the_reward_group(tmp_path):
     assert isinstance(cfg, EgoAVFlowConfig) and cfg.reward == RewardConfig(n_perturb=2, lambda_close=0.7)
     cfg.save_pretrained(tmp_path)
     saved = json.loads((tmp_path / "config.json").read_text())
-    assert not any(key.startswith("reward_") for key in saved)
+    assert all(saved[key] is None for key in FLAT_REWARD_KEYS)  # the aliases moved into `reward`
     assert saved["reward"]["n_perturb"] == 2 and saved["reward"]["lambda_close"] == 0.7
     assert PreTrainedConfig.from_pretrained(tmp_path) == cfg

@@ -9,13 +9,12 @@ Importing this module also makes LeRobot's training dataset skip the video the p
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 from dataclasses import dataclass, field
 from typing import Any
 
-import draccus
-from draccus.parsers.decoding import decode_dataclass
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
@@ -93,6 +92,19 @@ class EgoAVFlowConfig(PreTrainedConfig):
 
     # Visibility-aware reward (paper IV-B): weights, R_marg's perturbations, R_safe's scale.
     reward: RewardConfig = field(default_factory=RewardConfig)  # --policy.reward.lambda_close=... etc.
+    # The same parameters under the names of configs saved before `reward` (FLAT_REWARD_KEYS); a value
+    # given here moves into `reward` (unless `reward` sets that field to a non-default) and reads None.
+    reward_lambda_close: float | None = None  # alias of reward.lambda_close
+    reward_lambda_margin: float | None = None  # alias of reward.lambda_margin
+    reward_lambda_safe: float | None = None  # alias of reward.lambda_safe
+    reward_close_mode: str | None = None  # alias of reward.close_mode
+    reward_close_peak: float | None = None  # alias of reward.close_peak
+    reward_margin_perturbations: int | None = None  # alias of reward.n_perturb
+    reward_sigma_pos: float | None = None  # alias of reward.sigma_pos
+    reward_sigma_rot: float | None = None  # alias of reward.sigma_rot
+    reward_lambda_var: float | None = None  # alias of reward.lambda_var
+    reward_margin_px: float | None = None  # alias of reward.margin_px
+    reward_sigma_safe: float | None = None  # alias of reward.sigma_safe
 
     # Egocentric camera intrinsics (RealSense D435 colour, 640 x 480): the reward's camera (reward_camera).
     camera_fx: float = 587.91  # focal length x, pixels
@@ -134,7 +146,20 @@ class EgoAVFlowConfig(PreTrainedConfig):
         self.optimizer_lr = PRESET_LR[self.preset] if self.optimizer_lr is None else self.optimizer_lr
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps
+        self._move_flat_reward_keys()
         self._check_values()
+
+    def _move_flat_reward_keys(self) -> None:
+        """Move the values given under the flat aliases into ``reward`` (validated there)."""
+        defaults = RewardConfig()
+        moved = {}
+        for old, new in FLAT_REWARD_KEYS.items():
+            value = getattr(self, old)
+            if value is not None and getattr(self.reward, new) == getattr(defaults, new):
+                moved[new] = value
+            setattr(self, old, None)
+        if moved:
+            self.reward = dataclasses.replace(self.reward, **moved)
 
     def _check_values(self) -> None:
         errors = []
@@ -238,7 +263,7 @@ class EgoAVFlowConfig(PreTrainedConfig):
         return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
 
 
-# The reward's parameters as configs saved before they were grouped in ``reward`` name them.
+# The flat alias of each RewardConfig field, as configs saved before ``reward`` name them.
 FLAT_REWARD_KEYS = {
     "reward_lambda_close": "lambda_close",
     "reward_lambda_margin": "lambda_margin",
@@ -252,23 +277,6 @@ FLAT_REWARD_KEYS = {
     "reward_margin_px": "margin_px",
     "reward_sigma_safe": "sigma_safe",
 }
-
-
-def _decode_config(raw: Any, path: tuple[str, ...] = ()) -> EgoAVFlowConfig:
-    """Decode a saved config (``config.json``), reading the flat ``reward_*`` keys of older ones."""
-    if isinstance(raw, dict) and any(key in raw for key in FLAT_REWARD_KEYS):
-        raw = dict(raw)
-        reward = dict(raw.get("reward") or {})
-        for old, new in FLAT_REWARD_KEYS.items():
-            if old in raw:
-                reward.setdefault(new, raw.pop(old))
-        raw["reward"] = reward
-    return decode_dataclass(EgoAVFlowConfig, raw, path)
-
-
-# draccus decodes a config through this function wherever it is parsed as an EgoAVFlowConfig
-# (PreTrainedConfig.from_pretrained, --policy.path).
-draccus.decode.register(EgoAVFlowConfig, _decode_config)
 
 
 def drop_unused_video_features(dataset: Any) -> list[str]:
