@@ -287,6 +287,29 @@ def test_forward_sums_and_logs_the_three_losses():
     assert per_sample.shape == (3,)
 
 
+def test_training_noise_comes_from_the_policy_seed_and_step_not_the_global_stream():
+    """A training forward's noise depends on the policy's ``noise_seed`` and ``optimizer_steps`` (saved with
+    its weights) alone, and leaves the global generator as it was: what makes a resume exact."""
+    cfg = features_config()
+    batch = training_batch(cfg)
+    policies = []
+    for _ in range(2):
+        torch.manual_seed(0)  # the same weights and noise_seed
+        policies.append(EgoAVFlowPolicy(cfg))
+    a, b = policies
+    torch.manual_seed(5)
+    state = torch.get_rng_state()
+    loss_a = a.forward(batch)[0]
+    assert torch.equal(torch.get_rng_state(), state)
+    torch.manual_seed(99)
+    assert torch.equal(b.forward(batch)[0], loss_a)
+    for p in policies:
+        p.update()
+    assert int(a.optimizer_steps) == 1 and {"noise_seed", "optimizer_steps"} <= set(a.state_dict())
+    after_a, after_b = a.forward(batch)[0], b.forward(batch)[0]
+    assert torch.equal(after_a, after_b) and not torch.equal(after_a, loss_a)
+
+
 def test_flow_and_view_models_see_ground_truth_actions_while_training(monkeypatch):
     cfg = features_config()
     policy = EgoAVFlowPolicy(cfg)

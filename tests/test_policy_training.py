@@ -38,9 +38,14 @@ def trained_small_policy(tmp_path_factory):
         held = {k: bank[k][::3] for k in KEYS}
 
         def held_out_losses() -> dict[str, float]:
-            torch.manual_seed(1234)  # the same noise and timesteps at every evaluation
+            # An evaluation-mode forward draws from the global stream: the same noise and timesteps at
+            # every evaluation.
+            torch.manual_seed(1234)
+            policy.eval()
             with torch.no_grad():
-                return policy.forward(held)[1]
+                losses = policy.forward(held)[1]
+            policy.train()
+            return losses
 
         initial = held_out_losses()
         # A short run: AdamW at 1e-3 (the small preset's rate) without warm-up.

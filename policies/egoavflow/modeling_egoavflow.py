@@ -8,9 +8,10 @@ Human Viewpoint Imitation baseline) or by SVDD with the visibility-aware reward 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -161,6 +162,10 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             },
             egoavflow_normalization_stats(dataset_stats, config.min_std),
         )
+        # What a training forward's noise is drawn from (see _training_noise), saved with the weights.
+        self.register_buffer("noise_seed", torch.tensor(torch.initial_seed() % 2**63, dtype=torch.long))
+        self.register_buffer("optimizer_steps", torch.zeros((), dtype=torch.long))
+        self._forwards_since_update = 0
         # The view search's scene, robot mesh and reward (its reward_builder and sampler replaceable).
         self.planner = ViewPlanner(**self._planner_settings())
         self.last_plan: EgoAVFlowPlan | None = None
@@ -177,9 +182,32 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         self.planner.reset()
 
     def update(self) -> None:
-        """Update the EMA weights; ``lerobot-train`` calls this after every optimizer step."""
+        """Count the optimizer step and update the EMA weights; ``lerobot-train`` calls this after every
+        optimizer step."""
+        self.optimizer_steps += 1
+        self._forwards_since_update = 0
         if self.ema is not None:
             self.ema.update_parameters(self.models)
+
+    @contextlib.contextmanager
+    def _training_noise(self, device: torch.device) -> Iterator[None]:
+        """Draw the enclosed diffusion noise and timesteps from ``(noise_seed, optimizer_steps, forwards
+        since the last update)`` alone, and leave the global torch stream as it was.
+
+        LeRobot's checkpoint restores the global stream, but PyTorch's DataLoader draws a base seed from
+        it whenever an iterator starts: at every epoch and, on a resume, once more at the start. Noise
+        drawn from the global stream would then differ from the uninterrupted run's after a resume.
+        """
+        entropy = [int(self.noise_seed), int(self.optimizer_steps), self._forwards_since_update]
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # Each process of a multi-GPU run draws its own noise (rank 0 as a single process does).
+            entropy += [torch.distributed.get_rank()] if torch.distributed.get_rank() else []
+        words = np.random.SeedSequence(entropy).generate_state(2, np.uint32)
+        self._forwards_since_update += 1
+        devices = [device] if device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(int(words[0]) << 32 | int(words[1]))
+            yield
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
         """Sum of the three diffusion losses, each logged (``loss_robot``, ``loss_flow``, ``loss_view``)."""
@@ -198,15 +226,21 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                 valid_flow = ~batch[f"{FLOW}_is_pad"][:, h : h + T]
 
         robot, flow_model, view_policy = self.models["robot"], self.models["flow"], self.models["view"]
-        loss_robot = robot.loss(
-            gripper - gripper_offset[:, None], RobotPolicy.conditions(flow, state), valid_action
-        )
-        loss_flow = flow_model.loss(
-            FlowModel.to_sequence(future_flow), FlowModel.conditions(flow, state, view, gripper), valid_flow
-        )
-        loss_view = view_policy.loss(
-            camera - camera_offset[:, None], ViewPolicy.conditions(flow, view, gripper), valid_action
-        )
+        # Training forwards draw their noise from the policy's own seed and step (exact resume);
+        # evaluation forwards from the global stream.
+        noise = self._training_noise(action.device) if self.training else contextlib.nullcontext()
+        with noise:
+            loss_robot = robot.loss(
+                gripper - gripper_offset[:, None], RobotPolicy.conditions(flow, state), valid_action
+            )
+            loss_flow = flow_model.loss(
+                FlowModel.to_sequence(future_flow),
+                FlowModel.conditions(flow, state, view, gripper),
+                valid_flow,
+            )
+            loss_view = view_policy.loss(
+                camera - camera_offset[:, None], ViewPolicy.conditions(flow, view, gripper), valid_action
+            )
         loss = loss_robot + loss_flow + loss_view
         info = {
             "loss_robot": loss_robot.mean().item(),
