@@ -3,7 +3,10 @@
 Training sums the three DDPM losses; f and pi_v are conditioned on the ground-truth future gripper
 actions. Inference chains them (Algorithm 1): pi_r samples the gripper chunk, f the future flow given
 it, and pi_v the camera chunk given it, either by plain DDIM (``view_sampling="prior"``, the paper's
-Human Viewpoint Imitation baseline) or by SVDD with the visibility-aware reward (``"svdd"``).
+Human Viewpoint Imitation baseline) or by SVDD with the visibility-aware reward (``"svdd"``). The
+view search's scene, robot mesh, reward and sampler belong to the policy's
+:class:`~lerobot_egoavflow.planning.view_planner.ViewPlanner` (``policy.planner``); the policy maps
+its normalised model space to the planner's metres.
 """
 
 from __future__ import annotations
