@@ -9,6 +9,7 @@ Importing this module also makes LeRobot's training dataset skip the video the p
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 from dataclasses import dataclass, field
@@ -18,7 +19,9 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
 from lerobot_egoavflow.features import ACTION, ACTION_DIM, CAMERA_POSE, DEPTH, FLOW, STATE
+from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.pose_vector import CAMERA_POSE_DIM, GRIPPER_POSE_DIM
+from lerobot_egoavflow.planning.reward_config import RewardConfig
 
 logger = logging.getLogger(__name__)
 
@@ -87,20 +90,23 @@ class EgoAVFlowConfig(PreTrainedConfig):
     svdd_alpha: float = 0.0  # SVDD temperature; 0 selects the best candidate (argmax)
     inpaint_first_pose: bool = True  # SVDD re-imposes the current camera pose as the first step
 
-    # Visibility-aware reward (paper IV-B), metres and radians.
-    reward_lambda_close: float = 0.5  # lambda_c, weight of R_close
-    reward_lambda_margin: float = 0.1  # lambda_m, weight of R_marg
-    reward_lambda_safe: float = 1.0  # lambda_s, weight of R_safe (in [-1, 0])
-    reward_close_mode: str = "paper"  # R_close: "paper" exp(-d) or "peak" exp(-|d - peak|) (public code)
-    reward_close_peak: float = 0.3  # preferred camera-to-point distance of the "peak" mode
-    reward_margin_perturbations: int = 5  # J, perturbed viewpoints of R_marg
-    reward_sigma_pos: float = 0.02  # sigma_pos of the R_marg perturbations
-    reward_sigma_rot: float = 0.05  # sigma_rot of the R_marg perturbations
-    reward_lambda_var: float = 0.1  # lambda_var of R_marg
-    reward_margin_px: float = 3.0  # a visible point projects at least this far inside the image border
-    reward_sigma_safe: float = 0.1  # sigma_safe of R_safe
+    # Visibility-aware reward (paper IV-B): weights, R_marg's perturbations, R_safe's scale.
+    reward: RewardConfig = field(default_factory=RewardConfig)  # --policy.reward.lambda_close=... etc.
+    # The same parameters under the names of configs saved before `reward` (FLAT_REWARD_KEYS); a value
+    # given here moves into `reward` (unless `reward` sets that field to a non-default) and reads None.
+    reward_lambda_close: float | None = None  # alias of reward.lambda_close
+    reward_lambda_margin: float | None = None  # alias of reward.lambda_margin
+    reward_lambda_safe: float | None = None  # alias of reward.lambda_safe
+    reward_close_mode: str | None = None  # alias of reward.close_mode
+    reward_close_peak: float | None = None  # alias of reward.close_peak
+    reward_margin_perturbations: int | None = None  # alias of reward.n_perturb
+    reward_sigma_pos: float | None = None  # alias of reward.sigma_pos
+    reward_sigma_rot: float | None = None  # alias of reward.sigma_rot
+    reward_lambda_var: float | None = None  # alias of reward.lambda_var
+    reward_margin_px: float | None = None  # alias of reward.margin_px
+    reward_sigma_safe: float | None = None  # alias of reward.sigma_safe
 
-    # Egocentric camera intrinsics (RealSense D435 colour, 640 x 480).
+    # Egocentric camera intrinsics (RealSense D435 colour, 640 x 480): the reward's camera (reward_camera).
     camera_fx: float = 587.91  # focal length x, pixels
     camera_fy: float = 586.79  # focal length y, pixels
     camera_cx: float = 335.57  # principal point x, pixels
@@ -140,7 +146,20 @@ class EgoAVFlowConfig(PreTrainedConfig):
         self.optimizer_lr = PRESET_LR[self.preset] if self.optimizer_lr is None else self.optimizer_lr
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps
+        self._move_flat_reward_keys()
         self._check_values()
+
+    def _move_flat_reward_keys(self) -> None:
+        """Move the values given under the flat aliases into ``reward`` (validated there)."""
+        defaults = RewardConfig()
+        moved = {}
+        for old, new in FLAT_REWARD_KEYS.items():
+            value = getattr(self, old)
+            if value is not None and getattr(self.reward, new) == getattr(defaults, new):
+                moved[new] = value
+            setattr(self, old, None)
+        if moved:
+            self.reward = dataclasses.replace(self.reward, **moved)
 
     def _check_values(self) -> None:
         errors = []
@@ -163,8 +182,6 @@ class EgoAVFlowConfig(PreTrainedConfig):
             )
         if self.view_sampling not in ("svdd", "prior"):
             errors.append(f"view_sampling must be 'svdd' or 'prior', got {self.view_sampling!r}")
-        if self.reward_close_mode not in ("paper", "peak"):
-            errors.append(f"reward_close_mode must be 'paper' or 'peak', got {self.reward_close_mode!r}")
         if self.num_candidates < 1 or self.num_inference_steps < 1:
             errors.append("num_candidates and num_inference_steps must be positive")
         if self.T_marker_robot_base is not None and (
@@ -173,6 +190,17 @@ class EgoAVFlowConfig(PreTrainedConfig):
             errors.append("T_marker_robot_base must be a 4x4 matrix (list of 4 rows of 4)")
         if errors:
             raise ValueError("EgoAVFlowConfig: " + "; ".join(errors))
+
+    def reward_camera(self) -> PinholeCamera:
+        """The intrinsics the visibility reward projects with and depth frames are fused with."""
+        return PinholeCamera(
+            self.camera_fx,
+            self.camera_fy,
+            self.camera_cx,
+            self.camera_cy,
+            self.camera_width,
+            self.camera_height,
+        )
 
     @property
     def n_points(self) -> int:
@@ -233,6 +261,22 @@ class EgoAVFlowConfig(PreTrainedConfig):
 
     def get_scheduler_preset(self) -> DiffuserSchedulerConfig:
         return DiffuserSchedulerConfig(name=self.scheduler_name, num_warmup_steps=self.scheduler_warmup_steps)
+
+
+# The flat alias of each RewardConfig field, as configs saved before ``reward`` name them.
+FLAT_REWARD_KEYS = {
+    "reward_lambda_close": "lambda_close",
+    "reward_lambda_margin": "lambda_margin",
+    "reward_lambda_safe": "lambda_safe",
+    "reward_close_mode": "close_mode",
+    "reward_close_peak": "close_peak",
+    "reward_margin_perturbations": "n_perturb",
+    "reward_sigma_pos": "sigma_pos",
+    "reward_sigma_rot": "sigma_rot",
+    "reward_lambda_var": "lambda_var",
+    "reward_margin_px": "margin_px",
+    "reward_sigma_safe": "sigma_safe",
+}
 
 
 def drop_unused_video_features(dataset: Any) -> list[str]:

@@ -3,14 +3,18 @@
 Training sums the three DDPM losses; f and pi_v are conditioned on the ground-truth future gripper
 actions. Inference chains them (Algorithm 1): pi_r samples the gripper chunk, f the future flow given
 it, and pi_v the camera chunk given it, either by plain DDIM (``view_sampling="prior"``, the paper's
-Human Viewpoint Imitation baseline) or by SVDD with the visibility-aware reward (``"svdd"``).
+Human Viewpoint Imitation baseline) or by SVDD with the visibility-aware reward (``"svdd"``). The
+view search's scene, robot mesh, reward and sampler belong to the policy's
+:class:`~lerobot_egoavflow.planning.view_planner.ViewPlanner` (``policy.planner``); the policy maps
+its normalised model space to the planner's metres.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -37,9 +41,8 @@ from lerobot_egoavflow.geometry.pose_vector import (
     CAMERA_POSE_DIM,
     GRIPPER_POSE_DIM,
     camera_pose9_to_transform,
-    gripper_pose10_to_transform,
 )
-from lerobot_egoavflow.geometry.se3 import invert_transform
+from lerobot_egoavflow.planning.view_planner import ViewPlanner, ViewScore
 
 from .configuration_egoavflow import EgoAVFlowConfig
 from .flow_model import FlowModel
@@ -51,13 +54,7 @@ logger = logging.getLogger(__name__)
 
 GRIPPER_COMMAND = GRIPPER_POSE_DIM - 1  # channel of the open / closed command in p_t (never relative)
 OBSERVATION_KEYS = (STATE, FLOW, CAMERA_POSE)
-
-# Builds the reward of one replan from the predicted query points (B, T, N, 3) and gripper poses
-# (B, T, 10), in metres; the returned callable scores camera trajectories (B, M, T, 9) -> (B, M) and
-# returns its terms {name: (B, M)}.
-RewardBuilder = Callable[
-    [np.ndarray, np.ndarray], Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
-]
+_REAL_DTYPES = (torch.bool, torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
 
 
 @dataclass
@@ -168,15 +165,13 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             },
             egoavflow_normalization_stats(dataset_stats, config.min_std),
         )
-        # Inference-time collaborators, replaceable for tests and other setups. None selects the
-        # paper's: VisibilityReward (IV-B) and lerobot_egoavflow.planning.svdd_sampler.svdd_sample.
-        self.view_reward_builder: RewardBuilder | None = None
-        self.svdd_sampler: Callable[..., Any] | None = None
-        self.scene_mesh = None  # trimesh.Trimesh of the static scene, marker frame (see set_scene_mesh)
+        # What a training forward's noise is drawn from (see _training_noise), saved with the weights.
+        self.register_buffer("noise_seed", torch.tensor(torch.initial_seed() % 2**63, dtype=torch.long))
+        self.register_buffer("optimizer_steps", torch.zeros((), dtype=torch.long))
+        self._forwards_since_update = 0
+        # The view search's scene, robot mesh and reward (its reward_builder and sampler replaceable).
+        self.planner = ViewPlanner(**self._planner_settings())
         self.last_plan: EgoAVFlowPlan | None = None
-        self._kinematics = None
-        self._view_rewards: list[Any] = []  # VisibilityReward per batch element, kept across replans
-        self._view_rewards_config = None  # (RewardConfig, PinholeCamera) they were made with
         self.reset()
 
     # ------------------------------------------------------------------ LeRobot interface
@@ -187,14 +182,35 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         """Clear the observation history, the action queue and per-episode scene state."""
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in OBSERVATION_KEYS}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
-        self._tsdf: list[Any] = []
-        self._tsdf_mesh: list[tuple[int, Any] | None] = []  # (frames fused, mesh) last extracted
-        self._ik_warm_start: list[tuple[np.ndarray, np.ndarray] | None] = []
+        self.planner.reset()
 
     def update(self) -> None:
-        """Update the EMA weights; ``lerobot-train`` calls this after every optimizer step."""
+        """Count the optimizer step and update the EMA weights; ``lerobot-train`` calls this after every
+        optimizer step."""
+        self.optimizer_steps += 1
+        self._forwards_since_update = 0
         if self.ema is not None:
             self.ema.update_parameters(self.models)
+
+    @contextlib.contextmanager
+    def _training_noise(self, device: torch.device) -> Iterator[None]:
+        """Draw the enclosed diffusion noise and timesteps from ``(noise_seed, optimizer_steps, forwards
+        since the last update)`` alone, and leave the global torch stream as it was.
+
+        LeRobot's checkpoint restores the global stream, but PyTorch's DataLoader draws a base seed from
+        it whenever an iterator starts: at every epoch and, on a resume, once more at the start. Noise
+        drawn from the global stream would then differ from the uninterrupted run's after a resume.
+        """
+        entropy = [int(self.noise_seed), int(self.optimizer_steps), self._forwards_since_update]
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # Each process of a multi-GPU run draws its own noise (rank 0 as a single process does).
+            entropy += [torch.distributed.get_rank()] if torch.distributed.get_rank() else []
+        words = np.random.SeedSequence(entropy).generate_state(2, np.uint32)
+        self._forwards_since_update += 1
+        devices = [device] if device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(int(words[0]) << 32 | int(words[1]))
+            yield
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
         """Sum of the three diffusion losses, each logged (``loss_robot``, ``loss_flow``, ``loss_view``)."""
@@ -213,15 +229,21 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                 valid_flow = ~batch[f"{FLOW}_is_pad"][:, h : h + T]
 
         robot, flow_model, view_policy = self.models["robot"], self.models["flow"], self.models["view"]
-        loss_robot = robot.loss(
-            gripper - gripper_offset[:, None], RobotPolicy.conditions(flow, state), valid_action
-        )
-        loss_flow = flow_model.loss(
-            FlowModel.to_sequence(future_flow), FlowModel.conditions(flow, state, view, gripper), valid_flow
-        )
-        loss_view = view_policy.loss(
-            camera - camera_offset[:, None], ViewPolicy.conditions(flow, view, gripper), valid_action
-        )
+        # Training forwards draw their noise from the policy's own seed and step (exact resume);
+        # evaluation forwards from the global stream.
+        noise = self._training_noise(action.device) if self.training else contextlib.nullcontext()
+        with noise:
+            loss_robot = robot.loss(
+                gripper - gripper_offset[:, None], RobotPolicy.conditions(flow, state), valid_action
+            )
+            loss_flow = flow_model.loss(
+                FlowModel.to_sequence(future_flow),
+                FlowModel.conditions(flow, state, view, gripper),
+                valid_flow,
+            )
+            loss_view = view_policy.loss(
+                camera - camera_offset[:, None], ViewPolicy.conditions(flow, view, gripper), valid_action
+            )
         loss = loss_robot + loss_flow + loss_view
         info = {
             "loss_robot": loss_robot.mean().item(),
@@ -241,7 +263,9 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         ``select_action`` filled it, else the step is repeated).
         """
         cfg = self.config
-        state, flow, view = self._observation_history(batch)
+        state, flow, view = self._observation_history(
+            self._checked_observation(batch, "predict_action_chunk")
+        )
         models = self._inference_models()
         gripper_offset, camera_offset = self._relative_offsets(state[:, -1], view[:, -1])
 
@@ -262,7 +286,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                 current = self.stats.unnormalize(view[:, -1], CAMERA_POSE)
                 inpaint = self.stats.normalize(current, ACTION, ACTION_CAMERA) - camera_offset
             svdd = models["view"].sample_svdd(
-                view_conditions, reward_fn, inpaint, generator, self.svdd_sampler
+                view_conditions, reward_fn, inpaint, generator, self.planner.sample
             )
             camera = svdd.x0 + camera_offset[:, None]
         actions = torch.cat([gripper, camera], dim=-1)
@@ -275,7 +299,12 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
-        """The next action ``(B, 19)``; replans every ``n_action_steps`` calls from the queued history."""
+        """The next action ``(B, 19)``; replans every ``n_action_steps`` calls from the queued history.
+
+        ``batch`` is one normalised step, ``(B, ...)`` or unbatched; the batch size stays the same
+        until :meth:`reset`.
+        """
+        batch = self._checked_observation(batch, "select_action", history=False)
         self._observe_depth(batch)
         self._queues = populate_queues(
             self._queues, {k: v for k, v in batch.items() if k in OBSERVATION_KEYS}
@@ -290,34 +319,16 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
     def set_scene_mesh(self, mesh: Any | None) -> None:
         """Use a known static scene mesh (``trimesh.Trimesh``, marker frame) in the visibility reward,
         e.g. the simulation's ground truth; ``None`` falls back to ``scene_mesh_path``, then the TSDF."""
-        self.scene_mesh = mesh
+        self.planner.set_scene_mesh(mesh)
 
     def current_scene_mesh(self, index: int = 0) -> Any | None:
-        """The scene occluders of batch element ``index``: the set mesh, ``config.scene_mesh_path``, the
-        TSDF fused from ``observation.images.depth``, or None (robot mesh only)."""
-        if self.scene_mesh is None and self.config.scene_mesh_path:
-            import trimesh
-
-            self.scene_mesh = trimesh.load(self.config.scene_mesh_path, force="mesh")
-        if self.scene_mesh is not None:
-            return self.scene_mesh
-        if index < len(self._tsdf) and self._tsdf[index].num_frames > 0:
-            # Extract once per fused frame count: unchanged TSDF, same mesh object, BVH kept by the reward.
-            while len(self._tsdf_mesh) <= index:
-                self._tsdf_mesh.append(None)
-            frames = self._tsdf[index].num_frames
-            cached = self._tsdf_mesh[index]
-            if cached is None or cached[0] != frames:
-                self._tsdf_mesh[index] = cached = (frames, self._tsdf[index].extract_mesh())
-            return cached[1]
-        return None
+        """The scene occluders of batch element ``index`` (:meth:`ViewPlanner.current_scene_mesh`)."""
+        return self._view_planner().current_scene_mesh(index)
 
     @property
     def camera(self) -> PinholeCamera:
-        cfg = self.config
-        return PinholeCamera(
-            cfg.camera_fx, cfg.camera_fy, cfg.camera_cx, cfg.camera_cy, cfg.camera_width, cfg.camera_height
-        )
+        """The reward's camera, ``config.reward_camera()``."""
+        return self.config.reward_camera()
 
     # ------------------------------------------------------------------ internals
     def _check_training_batch(self, batch: dict[str, Tensor]) -> None:
@@ -341,18 +352,115 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                 "delta timestamps (lerobot.datasets.factory.resolve_delta_timestamps)."
             )
 
+    def _planner_settings(self) -> dict[str, Any]:
+        cfg = self.config
+        return {
+            "camera": cfg.reward_camera(),
+            "reward_config": cfg.reward,
+            "robot": cfg.robot,
+            "T_marker_robot_base": cfg.T_marker_robot_base,
+            "use_robot_mesh": cfg.use_robot_mesh,
+            "scene_mesh_path": cfg.scene_mesh_path,
+            "tsdf_voxel_size": cfg.tsdf_voxel_size,
+        }
+
+    def _view_planner(self) -> ViewPlanner:
+        """The planner with the config's current settings: one changed on a loaded policy takes effect."""
+        for name, value in self._planner_settings().items():
+            setattr(self.planner, name, value)
+        return self.planner
+
     def _inference_models(self) -> nn.ModuleDict:
         if self.ema is not None and int(self.ema.n_averaged) > 0:
             return self.ema.module
         return self.models
 
-    def _observation_history(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
-        """``(state (B, h, 10), flow (B, h, N, 4), view (B, h, 9))`` from a batch or the queues."""
-        h = self.config.n_obs_steps
-        single_step_ndim = {STATE: 2, FLOW: 3, CAMERA_POSE: 2}
+    def _checked_observation(
+        self, batch: dict[str, Any], caller: str, history: bool = True
+    ) -> dict[str, Any]:
+        """``batch`` with its observations as the models' dtype and device, each with a batch axis.
+
+        Raises one ``ValueError`` naming the key and the fix for: a missing observation, a shape other
+        than the trained features' (one step ``(B, *shape)``, or with ``history`` a window
+        ``(B, S >= n_obs_steps, *shape)``), unequal batch sizes, NaN or inf values, and a batch size
+        other than the queued history's (before :meth:`reset`). Unbatched observations get a batch
+        axis of 1, as LeRobot's ``AddBatchDimensionProcessorStep`` gives ``observation.state``.
+        """
+        where = f"EgoAVFlowPolicy.{caller}"
         missing = [key for key in OBSERVATION_KEYS if key not in batch]
         if missing:
-            raise ValueError(f"EgoAVFlowPolicy: the observation lacks {missing}")
+            raise ValueError(
+                f"{where}: the observation lacks {missing} (it has {sorted(batch)}); the policy reads "
+                f"{list(OBSERVATION_KEYS)}, normalised by its preprocessor"
+            )
+        parameter = next(self.models.parameters())
+        h = self.config.n_obs_steps
+        out = dict(batch)
+        sizes: dict[str, int] = {}
+        single_step = False
+        for key in (*OBSERVATION_KEYS, DEPTH):
+            if key not in batch:
+                continue
+            x = batch[key]
+            try:
+                x = torch.as_tensor(x)
+            except (TypeError, ValueError, RuntimeError) as e:
+                raise ValueError(
+                    f"{where}: '{key}' is a {type(x).__name__}, not a numeric array ({e})"
+                ) from e
+            if x.is_complex() or not (x.is_floating_point() or x.dtype in _REAL_DTYPES):
+                raise ValueError(f"{where}: '{key}' has dtype {x.dtype}, expected a real number type")
+            given = tuple(x.shape)
+            if key == DEPTH:  # (B, 1, H, W), (B, H, W, 1), (B, H, W) or an unbatched (H, W)
+                if x.ndim == 2:
+                    x = x[None]
+                if x.ndim not in (3, 4):
+                    raise ValueError(
+                        f"{where}: '{key}' has shape {given}, expected (B, H, W) or (B, 1, H, W)"
+                    )
+            else:
+                step = tuple(self.config.input_features[key].shape)
+                if x.ndim == len(step):  # unbatched
+                    x = x[None]
+                window = x.ndim == len(step) + 2
+                if tuple(x.shape[x.ndim - len(step) :]) != step or not (
+                    x.ndim == len(step) + 1 or (history and window and x.shape[1] >= h)
+                ):
+                    expected = f"(B, {', '.join(map(str, step))})"
+                    if history:
+                        expected += f" or (B, S >= {h}, {', '.join(map(str, step))})"
+                    hint = ""
+                    if key == FLOW and x.ndim >= 2 and x.shape[-2] != step[0]:
+                        hint = f"; the policy was trained with N = {step[0]} query points, not {x.shape[-2]}"
+                    raise ValueError(f"{where}: '{key}' has shape {given}, expected {expected}{hint}")
+                single_step = single_step or not window
+                finite = torch.isfinite(x)
+                if not bool(finite.all()):
+                    first = tuple(int(i) for i in torch.nonzero(~finite)[0])
+                    if len(given) < x.ndim:
+                        first = first[1:]
+                    raise ValueError(
+                        f"{where}: '{key}' holds {int((~finite).sum())} NaN or inf values, the first at "
+                        f"index {first} of its shape {given}; the policy refuses them (they would make "
+                        "every action NaN): repair or drop the observation"
+                    )
+            sizes[key] = x.shape[0]
+            out[key] = x.to(device=parameter.device, dtype=parameter.dtype)
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"{where}: the observations' batch sizes differ: {sizes}")
+        queued = self._queues[STATE]
+        size = sizes[STATE]
+        if single_step and queued and queued[-1].shape[0] != size:
+            raise ValueError(
+                f"{where}: a batch of {size} after batches of {queued[-1].shape[0]}: the queued history "
+                "and actions belong to the earlier batch; call policy.reset() before changing the batch size"
+            )
+        return out
+
+    def _observation_history(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """``(state (B, h, 10), flow (B, h, N, 4), view (B, h, 9))`` from a checked batch or the queues."""
+        h = self.config.n_obs_steps
+        single_step_ndim = {STATE: 2, FLOW: 3, CAMERA_POSE: 2}
         out = []
         for key in OBSERVATION_KEYS:
             x = batch[key]
@@ -363,10 +471,8 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                     if len(queue) == h
                     else x[:, None].expand(-1, h, *x.shape[1:])
                 )
-            elif x.ndim == single_step_ndim[key] + 1 and x.shape[1] >= h:
-                x = x[:, :h]
             else:
-                raise ValueError(f"EgoAVFlowPolicy: '{key}' has shape {tuple(x.shape)}")
+                x = x[:, :h]
             out.append(x)
         return out[0], out[1], out[2]
 
@@ -385,13 +491,14 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
 
     def _model_space_reward(
         self, future_flow_btn4: Tensor, gripper_bt10: Tensor, camera_offset_b9: Tensor
-    ) -> tuple[Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]], Callable[[Tensor], Tensor]]:
+    ) -> tuple[ViewScore, Callable[[Tensor], Tensor]]:
         """The replan's reward in metres, and SVDD's reward on pi_v's model space: candidates
         ``(B, M, T, 9)`` -> rewards ``(B, M)``."""
         flow_m = self.stats.unnormalize(future_flow_btn4, FLOW)
         gripper_m = self.stats.unnormalize(gripper_bt10, ACTION, ACTION_GRIPPER)
-        builder = self.view_reward_builder or self._visibility_reward
-        score = builder(flow_m[..., :FLOW_INDICATOR].double().cpu().numpy(), gripper_m.double().cpu().numpy())
+        score = self._view_planner().reward(
+            flow_m[..., :FLOW_INDICATOR].double().cpu().numpy(), gripper_m.double().cpu().numpy()
+        )
         offset = camera_offset_b9[:, None, None]
 
         def reward_fn(x0hat_bmt9: Tensor) -> Tensor:
@@ -401,101 +508,20 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
 
         return score, reward_fn
 
-    def _visibility_reward(
-        self, query_points_btn3: np.ndarray, gripper_bt10: np.ndarray
-    ) -> Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]:
-        """The paper's reward (:mod:`lerobot_egoavflow.planning.visibility_reward`), one per batch element."""
-        from lerobot_egoavflow.planning.visibility_reward import RewardConfig, VisibilityReward
-
-        cfg = self.config
-        reward_config = RewardConfig(
-            lambda_close=cfg.reward_lambda_close,
-            lambda_margin=cfg.reward_lambda_margin,
-            lambda_safe=cfg.reward_lambda_safe,
-            close_mode=cfg.reward_close_mode,
-            close_peak=cfg.reward_close_peak,
-            n_perturb=cfg.reward_margin_perturbations,
-            sigma_pos=cfg.reward_sigma_pos,
-            sigma_rot=cfg.reward_sigma_rot,
-            lambda_var=cfg.reward_lambda_var,
-            sigma_safe=cfg.reward_sigma_safe,
-            margin_px=cfg.reward_margin_px,
-        )
-        # One VisibilityReward per batch element, kept across replans: it keeps the scene's BVH while the
-        # same unchanged mesh is passed, so only the robot's (one small build) is redone per replan.
-        camera = self.camera
-        if self._view_rewards_config != (reward_config, camera):
-            self._view_rewards, self._view_rewards_config = [], (reward_config, camera)
-        while len(self._view_rewards) < len(query_points_btn3):
-            self._view_rewards.append(VisibilityReward(camera, reward_config))
-        rewards = self._view_rewards[: len(query_points_btn3)]
-        for b, reward in enumerate(rewards):
-            vertices, faces = self._robot_mesh(gripper_bt10[b], b)
-            reward.prepare(query_points_btn3[b], gripper_bt10[b], vertices, faces, self.current_scene_mesh(b))
-
-        def score(camera_bmt9: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-            per_batch = [reward(camera_mt9) for reward, camera_mt9 in zip(rewards, camera_bmt9, strict=True)]
-            terms = {k: np.stack([t[k] for _, t in per_batch]) for k in per_batch[0][1]}
-            return np.stack([r for r, _ in per_batch]), terms
-
-        return score
-
-    def _robot_mesh(self, gripper_t10: np.ndarray, index: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The arm posed by IK at each predicted gripper pose: vertices ``(T, V, 3)`` (marker frame), faces"""
-        if not self.config.use_robot_mesh:
-            return None, None
-        from lerobot_egoavflow.robots import RobotKinematics, get_robot_config
-
-        robot = get_robot_config(self.config.robot)
-        if self._kinematics is None:
-            self._kinematics = RobotKinematics(robot)
-        T_marker_base = (
-            np.asarray(self.config.T_marker_robot_base, dtype=np.float64)
-            if self.config.T_marker_robot_base is not None
-            else robot.T_marker_base
-        )
-        T_marker_tool, command = gripper_pose10_to_transform(gripper_t10)
-        T_base_tool = invert_transform(T_marker_base) @ T_marker_tool
-        while len(self._ik_warm_start) <= index:
-            self._ik_warm_start.append(None)
-        warm = self._ik_warm_start[index]
-        q_init = None
-        if warm is not None:
-            # Each goal starts from the previous replan's solution for the goal nearest to it: the same
-            # future time shifted by the executed steps in a control loop (or the same goal when the
-            # plan is unchanged), so round one of the solve usually converges from the warm start alone.
-            previous_pos_t3, previous_q_td = warm
-            gap = np.linalg.norm(T_base_tool[:, None, :3, 3] - previous_pos_t3[None], axis=-1)
-            q_init = previous_q_td[np.argmin(gap, axis=1)]
-        # Restarts from the configured seed at every replan, so a plan's robot mesh (and with it its
-        # reward) depends on the replan's inputs, not on the episodes run before it.
-        rng = np.random.default_rng(self._kinematics.ik_config.seed)
-        ik = self._kinematics.inverse(T_base_tool, q_init_bd=q_init, rng=rng)
-        self._ik_warm_start[index] = (T_base_tool[:, :3, 3], ik.q)
-        fingers = robot.finger_position(command) if robot.gripper_range is not None else None
-        return self._kinematics.posed_vertices(ik.q, T_marker_base, fingers), self._kinematics.faces
-
     def _observe_depth(self, batch: dict[str, Tensor]) -> None:
-        """Fuse ``observation.images.depth`` (metres) into a TSDF per batch element, unless a mesh is set."""
+        """Fuse ``observation.images.depth`` (metres) into the planner's TSDF, unless a mesh is known."""
         if DEPTH not in batch or CAMERA_POSE not in batch or self.config.view_sampling != "svdd":
             return
-        if self.scene_mesh is not None or self.config.scene_mesh_path:
+        planner = self._view_planner()
+        if not planner.fuses_depth:
             return
-        from lerobot_egoavflow.planning.scene_reconstruction import TSDFVolume
-
         depth = batch[DEPTH].detach().float().cpu()  # (B, 1, H, W), (B, H, W, 1) or (B, H, W)
         if depth.ndim == 4:
             depth = depth[:, 0] if depth.shape[1] == 1 else depth[..., 0]
         T_marker_cam = camera_pose9_to_transform(
             self.stats.unnormalize(batch[CAMERA_POSE], CAMERA_POSE).double().cpu().numpy()
         )
-        camera = self.camera
-        if depth.shape[-1] != camera.width:
-            camera = camera.scaled(depth.shape[-1] / camera.width)
-        while len(self._tsdf) < depth.shape[0]:
-            self._tsdf.append(TSDFVolume(voxel_size=self.config.tsdf_voxel_size))
-        for b in range(depth.shape[0]):
-            self._tsdf[b].integrate(depth[b].numpy(), camera, T_marker_cam[b])
+        planner.observe_depth(depth.numpy(), T_marker_cam)
 
     def _make_plan(
         self, actions: Tensor, future_flow: Tensor, svdd: Any | None, camera_offset: Tensor
