@@ -240,6 +240,8 @@ def convert_episode(
         hand_depth_aligned_rate=float(grip.depth_aligned.mean()),
         gripper_closed_rate=float(closed.mean()),
         point_coverage=[float(c) for c in flow[..., feat.FLOW_INDICATOR].mean(axis=0)],
+        camera=raw.camera.to_dict(),
+        depth_scale=float(raw.depth_scale),
     )
     return ConvertedEpisode(
         name=name,

@@ -37,6 +37,7 @@ from typing import Any
 from lerobot_egoavflow import features as feat
 
 from .convert import ConversionOptions, ConvertedEpisode, convert_episode
+from .dataset_camera import write_episode_cameras
 from .quality import EpisodeQuality, read_report, write_report
 from .raw_format import (
     BoardSpec,
@@ -543,6 +544,7 @@ def write_dataset(
         merged = staging / "merged"
         _merge(repo_id, sources, merged, expected_frames=sum(q.num_frames for q in qualities))
         write_report(merged, qualities, report.failures, _state(repo_id, spec, options, writer))
+        write_episode_cameras(merged, qualities)
         _move_into_place(merged, root)
         report.episodes = qualities
     shutil.rmtree(staging, ignore_errors=True)

@@ -38,6 +38,8 @@ class EpisodeQuality:
     gripper_closed_rate: float  # share of frames with the gripper closed
     point_coverage: list[float]  # per query point, share of frames with indicator 1
     warnings: list[str] = field(default_factory=list)  # what looks suspicious
+    camera: dict[str, Any] | None = None  # colour intrinsics and image size (PinholeCamera.to_dict)
+    depth_scale: float | None = None  # metres per depth unit of the recording
 
     def __post_init__(self) -> None:
         if not self.warnings:

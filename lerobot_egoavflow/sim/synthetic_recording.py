@@ -59,6 +59,9 @@ class SyntheticConfig:
     hand_miss_rate: float = 0.05  # share of frames where HaMeR finds no hand
     track_noise_px: float = 0.3  # CoTracker pixel noise
     image_noise: float = 2.0  # colour noise sigma (0..255)
+    # Part of the task's timeline (0 = start, 1 = end) the frames cover: fewer frames over a shorter
+    # part keep a real recording's motion per frame.
+    timeline: tuple[float, float] = (0.0, 1.0)
     board: BoardSpec = field(default_factory=BoardSpec)  # the board drawn into the images
 
     @property
@@ -163,7 +166,7 @@ class _Scene:
 
 
 def _make_scene(rng: np.random.Generator, n_frames: int, cfg: SyntheticConfig, n_points: int) -> _Scene:
-    s = np.linspace(0.0, 1.0, n_frames)
+    s = np.linspace(*cfg.timeline, n_frames)
     half = cfg.cube_size_m / 2
     yaw = rng.uniform(-0.4, 0.4)
     pick = np.array([rng.uniform(0.26, 0.32), rng.uniform(0.04, 0.10), -half])

@@ -18,6 +18,7 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
 from lerobot_egoavflow.features import ACTION, ACTION_DIM, CAMERA_POSE, DEPTH, FLOW, STATE
+from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.pose_vector import CAMERA_POSE_DIM, GRIPPER_POSE_DIM
 
 logger = logging.getLogger(__name__)
@@ -100,13 +101,15 @@ class EgoAVFlowConfig(PreTrainedConfig):
     reward_margin_px: float = 3.0  # a visible point projects at least this far inside the image border
     reward_sigma_safe: float = 0.1  # sigma_safe of R_safe
 
-    # Egocentric camera intrinsics (RealSense D435 colour, 640 x 480).
+    # Egocentric camera intrinsics: the dataset's camera when make_policy builds the policy from a dataset
+    # that states it (meta/egoavflow_cameras.json), else the RealSense D435 colour stream, 640 x 480.
     camera_fx: float = 587.91  # focal length x, pixels
     camera_fy: float = 586.79  # focal length y, pixels
     camera_cx: float = 335.57  # principal point x, pixels
     camera_cy: float = 242.20  # principal point y, pixels
     camera_width: int = 640  # image width, pixels
     camera_height: int = 480  # image height, pixels
+    camera_source: str = "default: RealSense D435 colour"  # where the camera above came from
 
     # Scene for the visibility reward.
     robot: str = "wx250s"  # manipulation arm whose posed mesh occludes query points (RobotConfig name)
@@ -173,6 +176,43 @@ class EgoAVFlowConfig(PreTrainedConfig):
             errors.append("T_marker_robot_base must be a 4x4 matrix (list of 4 rows of 4)")
         if errors:
             raise ValueError("EgoAVFlowConfig: " + "; ".join(errors))
+
+    def reward_camera(self) -> PinholeCamera:
+        """The camera the visibility reward projects with (the dataset's, see :meth:`set_dataset_camera`)."""
+        return PinholeCamera(
+            self.camera_fx,
+            self.camera_fy,
+            self.camera_cx,
+            self.camera_cy,
+            self.camera_width,
+            self.camera_height,
+        )
+
+    def set_dataset_camera(self, dataset_meta: Any) -> None:
+        """Take the camera from the dataset's metadata (``LeRobotDatasetMetadata`` or its root folder).
+
+        A dataset that does not state its camera leaves the config's camera (with a warning); one whose
+        episodes have different cameras raises ValueError (one policy scores with one camera).
+        """
+        from lerobot_egoavflow.conversion.dataset_camera import dataset_camera
+
+        camera = dataset_camera(dataset_meta)
+        if camera is None:
+            logger.warning(
+                "EgoAVFlow: the dataset does not state its camera; the reward uses %s (%s)",
+                self.reward_camera(),
+                self.camera_source,
+            )
+            return
+        self.camera_fx, self.camera_fy, self.camera_cx, self.camera_cy = (
+            camera.fx,
+            camera.fy,
+            camera.cx,
+            camera.cy,
+        )
+        self.camera_width, self.camera_height = camera.width, camera.height
+        name = getattr(dataset_meta, "repo_id", None) or str(dataset_meta)
+        self.camera_source = f"dataset: {name}"
 
     @property
     def n_points(self) -> int:

@@ -138,8 +138,10 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         **kwargs: Any,
     ):
         """``dataset_stats`` (passed by ``make_policy``) fill the statistics buffers; a loaded checkpoint
-        brings its own. ``dataset_meta`` is accepted as ``make_policy`` passes it, and not needed."""
+        brings its own. ``dataset_meta`` (passed by ``make_policy``) gives the reward its camera."""
         super().__init__(config)
+        if dataset_meta is not None:
+            config.set_dataset_camera(dataset_meta)
         config.validate_features()
         self.config = config
         n = config.n_points
@@ -314,10 +316,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
 
     @property
     def camera(self) -> PinholeCamera:
-        cfg = self.config
-        return PinholeCamera(
-            cfg.camera_fx, cfg.camera_fy, cfg.camera_cx, cfg.camera_cy, cfg.camera_width, cfg.camera_height
-        )
+        return self.config.reward_camera()
 
     # ------------------------------------------------------------------ internals
     def _check_training_batch(self, batch: dict[str, Tensor]) -> None:
