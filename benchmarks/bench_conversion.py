@@ -15,6 +15,10 @@ Wall-clock figures depend on what else runs on the machine, so the load average 
 frame are printed with them. Not a test: nothing is asserted.
 
     python benchmarks/bench_conversion.py [--episodes 4] [--frames 90] [--vcodec libsvtav1] [--raw-dir DIR]
+                                          [--importers]
+
+``--importers`` adds the share of ``egoavflow-import`` (HaMeR refit, CoTracker rescaling, a TUM file
+with lost frames) in importing and converting the same episodes.
 """
 
 from __future__ import annotations
@@ -110,6 +114,89 @@ def print_stages(r: dict) -> None:
     print(f"  {'merge, checks':<34} {'':>13} {1000 * rest / r['frames']:>13.1f}")
 
 
+def write_tool_outputs(episode_dir: Path, src: Path) -> None:
+    """A canonical episode rewritten as the tools leave it: the frames (linked), HaMeR's stacked outputs
+    with the network's focal length and the image centre, CoTracker's ``torch.save`` at 256 x 256 with
+    ``video_hw``, ORB-SLAM3's TUM file with every tenth frame lost (as in tests/test_importers.py)."""
+    import json
+    import shutil
+
+    import numpy as np
+    import torch
+    from lerobot_egoavflow.conversion.importers.hands import network_focal_length
+
+    from lerobot_egoavflow.geometry.camera import PinholeCamera
+
+    for sub in ("rgb", "depth"):
+        (src / sub).mkdir(parents=True, exist_ok=True)
+        for p in (episode_dir / sub).iterdir():
+            (src / sub / p.name).hardlink_to(p)
+    shutil.copy(episode_dir / "meta.json", src / "meta.json")
+    cam = PinholeCamera.from_dict(json.loads((episode_dir / "meta.json").read_text())["camera"])
+    wh = (cam.width, cam.height)
+    hands = np.load(episode_dir / "hamer.npz")
+    kp, valid = hands["keypoints_3d"].astype(np.float64), hands["valid"]
+    focal = network_focal_length(wh)
+    rel = kp - kp[:, :1]
+    uv, _ = cam.project(np.where(valid[:, None, None], kp, np.nan))
+    n = (np.nan_to_num(uv) - np.array(wh) / 2.0) / focal
+    cam_t = np.zeros((len(kp), 3))
+    for i in np.flatnonzero(valid):  # the virtual camera's translation (least squares over the joints)
+        A = np.zeros((42, 3))
+        A[0::2, 0], A[0::2, 2], A[1::2, 1], A[1::2, 2] = 1.0, -n[i, :, 0], 1.0, -n[i, :, 1]
+        b = np.empty(42)
+        b[0::2], b[1::2] = n[i, :, 0] * rel[i, :, 2] - rel[i, :, 0], n[i, :, 1] * rel[i, :, 2] - rel[i, :, 1]
+        cam_t[i] = np.linalg.lstsq(A, b, rcond=None)[0]
+    np.savez(
+        src / "hamer.npz",
+        pred_keypoints_3d=rel,
+        pred_cam_t_full=cam_t,
+        is_right=hands["is_right"],
+        valid=valid,
+        focal_length=focal,
+        img_size=np.array(wh),
+    )
+    tracks = np.load(episode_dir / "cotracker.npz")
+    t256 = (tracks["tracks"] + 0.5) * np.array([256 / cam.width, 256 / cam.height]) - 0.5
+    torch.save(
+        {
+            "pred_tracks": torch.from_numpy(t256[None].astype(np.float32)),
+            "pred_visibility": torch.from_numpy(tracks["visibility"][None]),
+            "video_hw": torch.tensor([256, 256]),
+        },
+        src / "cotracker.pt",
+    )
+    rows = np.loadtxt(episode_dir / "slam.txt")
+    kept = [i for i in range(len(rows)) if i % 10 != 5]
+    fps = json.loads((episode_dir / "meta.json").read_text())["fps"]
+    np.savetxt(src / "CameraTrajectory.txt", np.column_stack([np.array(kept) / fps, rows[kept]]), fmt="%.9f")
+
+
+def importer_share(raw: Path, tmp: Path, vcodec: str) -> None:
+    """Import every episode from its tools' outputs (egoavflow-import), convert the result, and print
+    the importers' share of the whole (target: under 10 %)."""
+    from lerobot_egoavflow.conversion.importers import import_episode
+    from lerobot_egoavflow.conversion.raw_format import list_episode_dirs, read_board, write_board
+
+    tools, imported = tmp / "tools", tmp / "imported"
+    write_board(imported, read_board(raw))
+    for ep in list_episode_dirs(raw):
+        write_tool_outputs(ep, tools / ep.name)
+    import evo.tools.file_interface  # noqa: F401  (imported once per process, like the converter's libraries)
+
+    start = time.perf_counter()
+    for src in sorted(tools.iterdir()):
+        import_episode(src, imported / src.name)
+    import_s = time.perf_counter() - start
+    conv = run(imported, tmp / "from-import", 1, vcodec, False, one_thread=False)
+    share = import_s / (import_s + conv["wall"])
+    print(
+        f"\nimporters (HaMeR refit, CoTracker 256 -> image, TUM with 10 % lost): {import_s:.2f} s for "
+        f"{conv['frames']} frames, conversion {conv['wall']:.1f} s: importers' share {share:.1%} "
+        f"(import / conversion = {import_s / conv['wall']:.3f}; target < 10 %)"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=4, help="synthetic episodes (even, for 2 workers)")
@@ -117,6 +204,7 @@ def main() -> None:
     parser.add_argument("--vcodec", default="libsvtav1", help="RGB codec (LeRobot's default is libsvtav1)")
     parser.add_argument("--depth", action="store_true", help="also encode the depth video")
     parser.add_argument("--no-scaling", action="store_true", help="only run 1 (the CLI's default)")
+    parser.add_argument("--importers", action="store_true", help="also: the importers' share of the time")
     parser.add_argument(
         "--raw-dir", type=Path, default=None, help="keep (or reuse) the synthetic raw data here"
     )
@@ -150,6 +238,8 @@ def main() -> None:
 
         default = convert("default", 1, one_thread=False)
         print_run("1. --workers 1 (2 threads, prefetch)", default, 1)
+        if args.importers:
+            importer_share(raw, Path(tmp), args.vcodec)
         if args.no_scaling:
             return
 

@@ -37,6 +37,7 @@ class RecordOptions:
     out: Path  # episode folder to write
     task: str  # task string for meta.json
     from_file: Path | None = None  # play this recording instead of a live camera
+    real_time: bool = False  # from_file: play at the recorded pace (as a live camera delivers frames)
     frames: int | None = None  # stop after this many frames (None: until the end / duration / Ctrl-C)
     duration_s: float | None = None  # stop after this many seconds of recording time
     width: int = 640  # live colour and depth stream size
@@ -89,7 +90,7 @@ def record(opts: RecordOptions) -> RecordResult:
     profile = pipeline.start(cfg)
     device = profile.get_device()
     if opts.from_file is not None:
-        device.as_playback().set_real_time(False)
+        device.as_playback().set_real_time(opts.real_time)
     colour = profile.get_stream(rs.stream.color).as_video_stream_profile()
     intr = colour.get_intrinsics()
     camera = PinholeCamera(intr.fx, intr.fy, intr.ppx, intr.ppy, intr.width, intr.height)
@@ -176,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="episode folder to write (RAW/EPISODE)")
     p.add_argument("--task", required=True, help="task string stored in meta.json")
     p.add_argument("--from-file", type=Path, help="play a .bag / .db3 recording instead of a live camera")
+    p.add_argument("--real-time", action="store_true", help="--from-file: play at the recorded pace")
     p.add_argument("--frames", type=int, help="stop after this many frames")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--width", type=int, default=640, help="live stream width")
@@ -192,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         out=args.out,
         task=args.task,
         from_file=args.from_file,
+        real_time=args.real_time,
         frames=args.frames,
         duration_s=args.duration,
         width=args.width,

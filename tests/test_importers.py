@@ -140,27 +140,34 @@ def network_outputs(episode: RawEpisode, mirror_left: bool):
     return frames, stored, cam_t, focal, wh
 
 
+def _crop_camera(episode: RawEpisode, t: int, cam_t: np.ndarray, focal: float, wh) -> tuple:
+    """A box around the hand's joints and the crop camera ``(s, tx, ty)`` that ``cam_crop_to_full``
+    turns into ``cam_t``."""
+    uv, _ = episode.camera.project(episode.keypoints_3d[t])
+    center = uv.mean(axis=0)
+    size = 1.2 * float(np.ptp(uv, axis=0).max())
+    s = 2 * focal / (size * cam_t[2])
+    pred_cam = np.array(
+        [
+            s,
+            cam_t[0] - 2 * (center[0] - wh[0] / 2) / (size * s),
+            cam_t[1] - 2 * (center[1] - wh[1] / 2) / (size * s),
+        ]
+    )
+    np.testing.assert_allclose(
+        cam_crop_to_full(pred_cam[None], center[None], np.array([size]), wh, focal)[0], cam_t
+    )
+    return pred_cam, center, size
+
+
 def write_hamer_per_frame(episode: RawEpisode, folder: Path) -> None:
-    """``hamer/<frame>.npz`` as one saves inside HaMeR's demo loop (docs/raw_format.md snippet): the crop
-    camera ``pred_cam`` with its box (``box_center``, ``box_size``), ``right``, the focal length and
-    ``img_size``; ``cam_crop_to_full`` is left to the importer."""
+    """``hamer/<frame>.npz`` as one saves inside HaMeR's demo loop: the crop camera ``pred_cam`` with its
+    box (``box_center``, ``box_size``), ``right``, the focal length and ``img_size``; ``cam_crop_to_full``
+    is left to the importer (the docs' snippet saves ``pred_cam_t_full`` instead, see below)."""
     frames, stored, cam_t, focal, wh = network_outputs(episode, mirror_left=True)
     folder.mkdir(parents=True, exist_ok=True)
     for i, t in enumerate(frames):
-        uv, _ = episode.camera.project(episode.keypoints_3d[t])
-        center = uv.mean(axis=0)
-        size = 1.2 * float(np.ptp(uv, axis=0).max())
-        s = 2 * focal / (size * cam_t[i, 2])
-        pred_cam = np.array(
-            [
-                s,
-                cam_t[i, 0] - 2 * (center[0] - wh[0] / 2) / (size * s),
-                cam_t[i, 1] - 2 * (center[1] - wh[1] / 2) / (size * s),
-            ]
-        )
-        np.testing.assert_allclose(
-            cam_crop_to_full(pred_cam[None], center[None], np.array([size]), wh, focal)[0], cam_t[i]
-        )
+        pred_cam, center, size = _crop_camera(episode, t, cam_t[i], focal, wh)
         np.savez(
             folder / f"{t:06d}.npz",
             pred_keypoints_3d=stored[i : i + 1].astype(np.float32),
@@ -606,3 +613,88 @@ def test_cli_prints_the_detection_and_writes_the_board(recording, capsys):
     assert (root / "cli_raw" / "board.json").is_file()
     assert import_cli.main(["--src", str(src), "--out", str(out), "--trajectory", "tum"]) == 2
     assert "missing file for --trajectory tum" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------- the docs' saving snippets, run
+
+
+def _doc_snippets() -> list[str]:
+    """The python blocks of docs/raw_format.md's "Saving snippets" section, in order."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "raw_format.md").read_text()
+    section = text[text.index("### Saving snippets") :]
+    section = section[: section.index("\n## ")]
+    return [block.split("```", 1)[0] for block in section.split("```python\n")[1:]]
+
+
+def test_hamer_saving_snippet_output_imports(recording, reference):
+    """The HaMeR snippet run per frame with HaMeR's batch keys and model outputs (left hands: the crop
+    camera's tx of the mirrored crop, keypoints of the right-hand model) and HaMeR's cam_crop_to_full."""
+    from types import SimpleNamespace
+
+    episode, _ = recording
+    snippet = _doc_snippets()[0]
+    src = _with_canonical(recording, "hamer-snippet", ("cotracker.npz", "slam.txt"))
+    out_dir = src / "hamer"
+    out_dir.mkdir()
+    frames, stored, cam_t, focal, wh = network_outputs(episode, mirror_left=True)
+    model_cfg = SimpleNamespace(
+        EXTRA=SimpleNamespace(FOCAL_LENGTH=5000.0), MODEL=SimpleNamespace(IMAGE_SIZE=256)
+    )
+
+    def cam_crop_to_full_torch(cam, center, size, img_size, f):
+        return torch.from_numpy(
+            cam_crop_to_full(cam.numpy(), center.numpy(), size.numpy(), tuple(img_size[0].tolist()), float(f))
+        )
+
+    for i, t in enumerate(frames):
+        pred_cam, center, size = _crop_camera(episode, t, cam_t[i], focal, wh)
+        right = float(episode.is_right[t])
+        raw_cam = pred_cam * [1.0, 2 * right - 1, 1.0]  # the network's camera of the (mirrored) crop
+        batch = {
+            "right": torch.tensor([right]),
+            "box_center": torch.tensor(center[None]),
+            "box_size": torch.tensor([size]),
+            "img_size": torch.tensor([wh], dtype=torch.float32),
+        }
+        outputs = {
+            "pred_cam": torch.tensor(raw_cam[None]),
+            "pred_keypoints_3d": torch.tensor(stored[i : i + 1]),
+        }
+        namespace = {
+            "dataloader": [batch],
+            "recursive_to": lambda b, d: b,
+            "device": "cpu",
+            "model": lambda b, o=outputs: o,
+            "model_cfg": model_cfg,
+            "cam_crop_to_full": cam_crop_to_full_torch,
+            "img_path": f"{t:06d}.jpg",
+            "out_dir": out_dir,
+            "torch": torch,
+            "np": np,
+            "Path": Path,
+        }
+        exec(snippet, namespace)
+    assert len(list(out_dir.glob("*.npz"))) == len(frames)
+    _, got = _import_and_convert(recording, src, ImportOptions(hands="hamer"), "hamer-snippet")
+    assert_agrees(got, reference)
+
+
+def test_cotracker_saving_snippet_output_imports(recording, reference):
+    """The CoTracker snippet with a 256 x 256 video: the saved video_hw rescales the tracks."""
+    episode, root = recording
+    snippet = _doc_snippets()[1]
+    src = _with_canonical(recording, "cotracker-snippet", ("hamer.npz", "slam.txt"))
+    scaled = root / "scratch" / "c.pt"
+    scaled.parent.mkdir(exist_ok=True)
+    write_cotracker_pt(episode, scaled, wh=(256, 256))
+    saved = torch.load(scaled, weights_only=True)
+    namespace = {
+        "cotracker": lambda video, queries: (saved["pred_tracks"], saved["pred_visibility"]),
+        "video": torch.zeros((1, N_FRAMES, 3, 256, 256), dtype=torch.uint8),
+        "queries": saved["queries"][0],
+        "out_dir": src,
+        "torch": torch,
+    }
+    exec(snippet, namespace)
+    _, got = _import_and_convert(recording, src, ImportOptions(), "cotracker-snippet")
+    assert_agrees(got, reference)

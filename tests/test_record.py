@@ -136,6 +136,32 @@ def test_recorded_episode_converts_like_the_canonical_one(recorded):
     assert cam.max() < 0.002 and grip.max() < 0.005, (cam.max(), grip.max())
 
 
+def test_ctrl_c_leaves_a_complete_episode(recorded, tmp_path):
+    """SIGINT while recording (played at the recorded pace): every written frame has colour and depth,
+    and meta.json lists exactly those frames."""
+    import signal
+    import subprocess
+    import sys
+
+    _, root, _ = recorded
+    out = tmp_path / "ep"
+    cmd = [sys.executable, "-m", "lerobot_egoavflow.conversion.realsense_record", "--from-file"]
+    cmd += [str(root / "recording.db3"), "--out", str(out), "--task", "t", "--real-time", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "rgb" / "000003.png").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0, stderr
+    assert "stopped by Ctrl-C" in stdout
+    meta = json.loads((out / "meta.json").read_text())
+    n = len(meta["frame_timestamps_s"])
+    assert 4 <= n < N_FRAMES
+    assert sorted(p.name for p in (out / "rgb").iterdir()) == [f"{i:06d}.png" for i in range(n)]
+    assert sorted(p.name for p in (out / "depth").iterdir()) == [f"{i:06d}.png" for i in range(n)]
+
+
 def test_existing_episode_is_not_overwritten(recorded, capsys):
     _, root, out = recorded
     assert record_main(["--from-file", str(root / "recording.db3"), "--out", str(out), "--task", "t"]) == 2
