@@ -365,7 +365,7 @@ def write_droid_pth(episode, path, stride=3, keyframe_every=1):
     stride-subsampled images), ``poses`` (K, 7) world-to-camera ``tx ty tz qx qy qz qw`` (lietorch
     order), ``images``, ``disps``, ``intrinsics``; monocular, so at its own scale."""
     frames = np.arange(0, episode.num_frames, stride)[::keyframe_every]
-    T_cam_world = invert_transform(episode.T_world_cam[frames] * np.array([1, 1, 1, 1.0]))
+    T_cam_world = invert_transform(episode.T_world_cam[frames])
     scale = 0.37
     T_cam_world[:, :3, 3] *= scale
     poses = np.concatenate([T_cam_world[:, :3, 3], matrix_to_quat_xyzw(T_cam_world[:, :3, :3])], axis=1)
