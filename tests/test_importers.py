@@ -439,6 +439,12 @@ def _trajectory_case(name, episode, src):
         return ImportOptions(
             trajectory="matrices", trajectory_path=src / "T_cam_world.npy", trajectory_convention="w2c"
         )
+    if name == "egoavflow-zarr":
+        import zarr
+
+        group = zarr.open_group(str(src / "episode.zarr"), mode="w")
+        group.create_array("extrinsics_droid", data=episode.T_world_cam)  # the public code's (T, 4, 4)
+        return ImportOptions()
     if name == "orb-keyframes":
         write_tum(episode, src / "KeyFrameTrajectory.txt", every[::2], stamps=every[::2] / FPS)
         return ImportOptions()
@@ -463,6 +469,7 @@ TRAJECTORY_CASES = [
     "euroc",
     "kitti",
     "matrices-w2c",
+    "egoavflow-zarr",
     "orb-keyframes",
     "mast3r",
     "droid-pth",

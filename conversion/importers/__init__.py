@@ -82,6 +82,7 @@ _DEFAULT_PATHS = {
         "mast3r": ("mast3r.txt",),
         "euroc": ("f_dataset-CameraTrajectory.txt", "data.csv"),
         "kitti": ("poses.txt",),
+        "egoavflow-zarr": ("episode.zarr", "data.zarr"),
         "droid-pth": ("reconstruction.pth", "droid.pth"),
         "matrices": ("T_world_cam.npy", "extrinsics.npy"),
         "aria-mps": ("closed_loop_trajectory.csv",),
@@ -140,6 +141,13 @@ def detect(src: Path) -> dict[str, tuple[str, Path] | None]:
         if (p := _first_existing(src, _DEFAULT_PATHS["trajectory"][fmt])) is not None:
             traj = (fmt, p)
             break
+    if traj is None:
+        zarrs = sorted(
+            p
+            for p in src.glob("*.zarr")
+            if any((p / k).exists() for k in ("extrinsics_droid", "extrinsics_droid_all"))
+        )
+        traj = ("egoavflow-zarr", zarrs[0]) if zarrs else None
     if traj is None and out["frames"] is not None and out["frames"][0] == "record3d":
         traj = ("record3d", _first_existing(src, _DEFAULT_PATHS["trajectory"]["record3d"]))
     if traj is None and (p := _first_existing(src, _DEFAULT_PATHS["trajectory"]["canonical"])) is not None:
@@ -310,6 +318,8 @@ def _read_trajectory(fmt: str, path: Path, frames: fr.FrameSource, opts: ImportO
         return tj.read_euroc(path)
     if fmt == "kitti":
         return tj.read_kitti(path)
+    if fmt == "egoavflow-zarr":
+        return tj.read_egoavflow_zarr(path)
     if fmt == "droid-pth":
         return tj.read_droid_pth(path, opts.droid_stride)
     if fmt == "matrices":

@@ -25,6 +25,9 @@ TRAJECTORY_FORMATS = {
     "orb-keyframes": "ORB-SLAM3 SaveKeyFrameTrajectoryTUM: TUM rows of keyframes only",
     "mast3r": "MASt3R-SLAM save_traj: TUM rows of keyframes, camera-to-world, t = frame / fps",
     "euroc": "ORB-SLAM3 EuRoC variant (TUM rows, t in ns) or a EuRoC ground-truth CSV, camera-to-world",
+    "egoavflow-zarr": "the public EgoAVFlow code's zarr: extrinsics_droid (T, 4, 4) camera-to-world "
+    "per frame "
+    "(or extrinsics_droid_all, SLAM warm-up frames included)",
     "kitti": "KITTI poses: one 3x4 camera-to-world row per frame, no timestamps",
     "droid-pth": "DROID-SLAM demo --reconstruction_path .pth: keyframe world-to-camera 'poses' (K, 7) "
     "tx ty tz qx qy qz qw and 'tstamps' (indices of the stride-subsampled frames)",
@@ -151,6 +154,26 @@ def read_matrices(path: Path, convention: str = "c2w") -> Trajectory:
         raise _fail(path.name, "pose", "NaN or inf values")
     T = invert_transform(m) if convention == "w2c" else m
     return Trajectory(np.arange(len(T), dtype=np.float64), T, "frame", path.name)
+
+
+def read_egoavflow_zarr(path: Path) -> Trajectory:
+    """``extrinsics_droid`` (T, 4, 4) camera-to-world, or ``extrinsics_droid_all`` (warm-up included),
+    from the public code's episode zarr."""
+    try:
+        import zarr
+
+        group = zarr.open_group(str(path), mode="r")
+        key = next((k for k in ("extrinsics_droid", "extrinsics_droid_all") if k in group), None)
+        if key is None:
+            raise _fail(path.name, "extrinsics_droid", "missing array")
+        m = np.asarray(group[key][...], dtype=np.float64)
+    except RawFormatError:
+        raise
+    except Exception as e:  # zarr raises many types for damaged stores
+        raise _fail(path.name, "-", f"unreadable zarr ({type(e).__name__}: {e})") from e
+    if m.ndim != 3 or m.shape[1:] != (4, 4) or not np.isfinite(m).all():
+        raise _fail(path.name, key, f"shape {m.shape} or non-finite values, expected finite (T, 4, 4)")
+    return Trajectory(np.arange(len(m), dtype=np.float64), m, "frame", path.name)
 
 
 def read_aria_mps(path: Path, T_device_cam: np.ndarray) -> Trajectory:
