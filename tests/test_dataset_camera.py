@@ -44,8 +44,39 @@ def test_each_episode_camera_is_in_the_metadata_and_read_back_by_lerobot(dataset
     assert all(c.camera == camera and c.depth_scale == 0.001 for c in cams)
     meta = LeRobotDatasetMetadata(REPO_ID, root=root)
     assert dataset_camera(meta) == camera
-    # The file sits in meta/, which push_to_hub uploads and LeRobotDatasetMetadata downloads.
-    assert CAMERAS_FILE.startswith("meta/")
+
+
+def test_the_cameras_survive_push_to_hub_and_the_metadata_download(dataset, monkeypatch, tmp_path):
+    """LeRobot's own push_to_hub (its Hub calls recorded instead of sent) uploads the file, and the
+    ``meta/`` download LeRobotDatasetMetadata does from the Hub fetches it."""
+    import shutil
+
+    from huggingface_hub import HfApi
+    from huggingface_hub.repocard import RepoCard
+    from huggingface_hub.utils import filter_repo_objects
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root, camera = dataset
+    uploads = []
+    monkeypatch.setattr(HfApi, "create_repo", lambda self, **kw: None)
+    monkeypatch.setattr(HfApi, "upload_folder", lambda self, **kw: uploads.append(kw))
+    monkeypatch.setattr(HfApi, "delete_tag", lambda self, *a, **kw: None)
+    monkeypatch.setattr(HfApi, "create_tag", lambda self, *a, **kw: None)
+    monkeypatch.setattr(RepoCard, "push_to_hub", lambda self, *a, **kw: None)
+    LeRobotDataset(REPO_ID, root=root).push_to_hub()
+    (kw,) = uploads
+    files = [str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()]
+    uploaded = list(
+        filter_repo_objects(files, allow_patterns=kw["allow_patterns"], ignore_patterns=kw["ignore_patterns"])
+    )
+    assert CAMERAS_FILE in uploaded
+    fetched = list(filter_repo_objects(uploaded, allow_patterns="meta/"))  # what LeRobotDatasetMetadata pulls
+    assert CAMERAS_FILE in fetched
+    hub = tmp_path / "from_hub"
+    for f in fetched:
+        (hub / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(root / f, hub / f)
+    assert dataset_camera(LeRobotDatasetMetadata(REPO_ID, root=hub)) == camera
 
 
 def test_policy_made_from_the_dataset_uses_its_camera_and_keeps_it(dataset, tmp_path):
