@@ -90,6 +90,14 @@ def test_policy_made_from_the_dataset_uses_its_camera_and_keeps_it(dataset, tmp_
     policy = make_policy(cfg, ds_meta=meta)
     assert policy.config.reward_camera() == camera and policy.camera == camera
     assert policy.config.camera_source == f"dataset: {REPO_ID}"
+    # The visibility reward the view policy's SVDD sampler scores with is built with that camera.
+    import numpy as np
+
+    gripper = np.zeros((1, cfg.horizon, 10))
+    gripper[..., 3], gripper[..., 7] = 1.0, 1.0  # identity rotation in the 6D encoding
+    points = np.full((1, cfg.horizon, 2, 3), 0.5) * np.array([0.0, 0.0, 1.0])
+    policy._visibility_reward(points, gripper)
+    assert policy._view_rewards[0].camera == camera
     policy.save_pretrained(tmp_path / "ckpt")
     saved = json.loads((tmp_path / "ckpt" / "config.json").read_text())
     assert (saved["camera_fx"], saved["camera_width"]) == (camera.fx, camera.width)
