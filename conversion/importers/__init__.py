@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +54,6 @@ class ImportResult:
     num_frames: int  # frames written
     hand_refit_rms_px: float  # RMS reprojection error of the hands' refit (0 without a refit)
     seconds: float  # wall time of the import
-    notes: list[str] = field(default_factory=list)  # warnings worth printing
 
     def describe(self) -> str:
         return ", ".join(
