@@ -135,8 +135,10 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         **kwargs: Any,
     ):
         """``dataset_stats`` (passed by ``make_policy``) fill the statistics buffers; a loaded checkpoint
-        brings its own. ``dataset_meta`` is accepted as ``make_policy`` passes it, and not needed."""
+        brings its own. ``dataset_meta`` (passed by ``make_policy``) gives the reward its camera."""
         super().__init__(config)
+        if dataset_meta is not None:
+            config.set_dataset_camera(dataset_meta)
         config.validate_features()
         self.config = config
         n = config.n_points
