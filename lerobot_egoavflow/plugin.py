@@ -8,6 +8,7 @@ import logging
 _REGISTERING_MODULES = (
     "lerobot_egoavflow.policies.egoavflow.configuration_egoavflow",
     "lerobot_egoavflow.envs.configuration_egoavflow_env",
+    "lerobot_egoavflow.hardware",
 )
 
 
