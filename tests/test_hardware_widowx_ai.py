@@ -22,7 +22,7 @@ import pytest
 pytest.importorskip("trossen_arm")
 pytest.importorskip("trossen_arm_sim")
 
-from lerobot_egoavflow.hardware.widowx_ai import (  # noqa: E402
+from lerobot_egoavflow.hardware.widowx_ai import (
     ARM_JOINTS,
     RobotConnectionError,
     WidowXAI,
@@ -168,6 +168,6 @@ def test_no_controller_gives_a_clear_error(tmp_path):
     if _port_open(TCP_PORT):
         pytest.skip("a controller answers on 127.0.0.1")
     start = time.monotonic()
-    with pytest.raises(RobotConnectionError, match="no WidowX AI controller answers at 127.0.0.1"):
+    with pytest.raises(RobotConnectionError, match=r"no WidowX AI controller answers at 127\.0\.0\.1"):
         robot.connect()
     assert time.monotonic() - start < 5.0

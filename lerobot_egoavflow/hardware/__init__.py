@@ -5,6 +5,8 @@ camera type ``egoavflow_mujoco`` with LeRobot (the plugin imports it, so every L
 LeRobot's factories find each device class here by its config's name without "Config".
 """
 
+from lerobot_egoavflow.hardware.mujoco_camera import MujocoCamera, MujocoCameraConfig
 from lerobot_egoavflow.hardware.widowx_ai import WidowXAI, WidowXAIConfig
+from lerobot_egoavflow.hardware.z1 import Z1, Z1Config
 
-__all__ = ["WidowXAI", "WidowXAIConfig"]
+__all__ = ["Z1", "MujocoCamera", "MujocoCameraConfig", "WidowXAI", "WidowXAIConfig", "Z1Config"]
