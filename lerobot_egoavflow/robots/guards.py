@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh
@@ -230,7 +230,8 @@ class RigGuard:
             if name not in self.arms:
                 refusals.append(Refusal(name, "non_finite", f"no guard for arm {name!r}"))
                 continue
-            refusals += self.arms[name].check(q, None if q_currents is None else q_currents.get(name))
+            found = self.arms[name].check(q, None if q_currents is None else q_currents.get(name))
+            refusals += [replace(r, arm=name) for r in found]  # named by this rig's key for the arm
         if refusals:
             return refusals
         for a, b in self.clearance_pairs:
