@@ -6,7 +6,17 @@ LeRobot's factories find each device class here by its config's name without "Co
 """
 
 from lerobot_egoavflow.hardware.mujoco_camera import MujocoCamera, MujocoCameraConfig
+from lerobot_egoavflow.hardware.rig import EgoAVFlowRig, EgoAVFlowRigConfig
 from lerobot_egoavflow.hardware.widowx_ai import WidowXAI, WidowXAIConfig
 from lerobot_egoavflow.hardware.z1 import Z1, Z1Config
 
-__all__ = ["Z1", "MujocoCamera", "MujocoCameraConfig", "WidowXAI", "WidowXAIConfig", "Z1Config"]
+__all__ = [
+    "Z1",
+    "EgoAVFlowRig",
+    "EgoAVFlowRigConfig",
+    "MujocoCamera",
+    "MujocoCameraConfig",
+    "WidowXAI",
+    "WidowXAIConfig",
+    "Z1Config",
+]

@@ -1,0 +1,216 @@
+"""The paper's rig as one LeRobot robot: the WidowX AI manipulates, the Z1 carries the D435.
+
+Observations are the two arms' joints (``widowx.joint_0.pos`` .., ``z1.joint1.pos`` ..) and the
+camera (``d435`` colour (H, W, 3) and, with depth, ``d435.depth`` (H, W, 1) uint16 mm) through
+LeRobot's own RealSense camera (a MuJoCo-rendered one for tests and dry runs). Actions are the two
+arms' joint targets; before either arm moves, :class:`RigGuard` checks both together, the clearance
+between the arms' posed meshes included, and a refused pair holds both arms at their last safe
+targets. The extrinsics (both bases in the marker frame, the D435 on the Z1's flange) come from
+``egoavflow-calibrate`` and live in LeRobot's calibration file of this robot.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from lerobot.cameras import CameraConfig
+from lerobot.cameras.realsense import RealSenseCameraConfig
+from lerobot.cameras.utils import make_cameras_from_configs
+from lerobot.robots import Robot, RobotConfig
+
+from lerobot_egoavflow.hardware.widowx_ai import ARM_JOINTS, WidowXAI, WidowXAIConfig
+from lerobot_egoavflow.hardware.z1 import Z1, Z1Config
+from lerobot_egoavflow.robots import Z1_D435, RobotKinematics, get_robot_config
+from lerobot_egoavflow.robots.calibration import CalibrationError, RigCalibration
+from lerobot_egoavflow.robots.guards import ArmGuard, ArmGuardConfig, RigGuard, SafeTargets
+
+logger = logging.getLogger(__name__)
+
+
+def _default_cameras() -> dict[str, CameraConfig]:
+    return {
+        "d435": RealSenseCameraConfig(
+            serial_number_or_name="Intel RealSense D435", fps=30, width=640, height=480, use_depth=True
+        )
+    }
+
+
+@RobotConfig.register_subclass("egoavflow_rig")
+@dataclass
+class EgoAVFlowRigConfig(RobotConfig):
+    # The manipulation arm and the camera arm (their own settings: addresses, backends, dry run).
+    widowx: WidowXAIConfig = field(default_factory=WidowXAIConfig)
+    z1: Z1Config = field(default_factory=Z1Config)
+    # The D435 on the Z1 (`lerobot-find-cameras realsense` lists serial numbers).
+    cameras: dict[str, CameraConfig] = field(default_factory=_default_cameras)
+    # Kinematic model of the WidowX for the clearance check (a `lerobot_egoavflow.robots` name).
+    widowx_model: str = "widowx_ai"
+    # Least distance between the two arms' surfaces, m.
+    min_clearance_m: float = 0.05
+    # Log every command instead of sending it, for both arms.
+    dry_run: bool = False
+
+
+class EgoAVFlowRig(Robot):
+    config_class = EgoAVFlowRigConfig
+    name = "egoavflow_rig"
+
+    def __init__(self, config: EgoAVFlowRigConfig):
+        self.rig_calibration: RigCalibration | None = None
+        super().__init__(config)
+        self.config = config
+        config.widowx.dry_run = config.widowx.dry_run or config.dry_run
+        config.z1.dry_run = config.z1.dry_run or config.dry_run
+        if self.rig_calibration is not None:
+            T = self.rig_calibration
+            config.widowx.T_marker_base = T.transform("T_marker_widowx_base").reshape(-1).tolist()
+            config.z1.T_marker_base = T.transform("T_marker_z1_base").reshape(-1).tolist()
+        self.widowx = WidowXAI(config.widowx)
+        self.z1 = Z1(config.z1)
+        # Built on connect: LeRobot's RealSense camera looks its device up when constructed.
+        self.cameras = {}
+        self.safe: SafeTargets | None = None
+        self.last_refusals = []
+
+    # LeRobot keeps motor calibrations in this file; the rig keeps its extrinsics there instead.
+    def _load_calibration(self, fpath=None) -> None:
+        path = self.calibration_fpath if fpath is None else fpath
+        try:
+            self.rig_calibration = RigCalibration.load(path)
+        except CalibrationError as err:
+            logger.warning("%s: ignoring the calibration file: %s", self, err)
+
+    def _save_calibration(self, fpath=None) -> None:
+        self.rig_calibration.save(self.calibration_fpath if fpath is None else fpath)
+
+    @property
+    def is_calibrated(self) -> bool:
+        return self.rig_calibration is not None
+
+    def calibrate(self) -> None:
+        """Explain where the extrinsics come from; `egoavflow-calibrate` solves them from recorded views."""
+        print(
+            f"{self}: record the D435's views of the board at 8+ Z1 poses and the WidowX's touches of "
+            f"board corners (docs/robots.md, calibration), then run `egoavflow-calibrate VIEWS "
+            f"--robot-id {self.id}`; it writes {self.calibration_fpath}."
+        )
+
+    @property
+    def _camera_features(self) -> dict:
+        out = {}
+        for key, cfg in self.config.cameras.items():
+            out[key] = (cfg.height, cfg.width, 3)
+            if getattr(cfg, "use_depth", False):
+                out[f"{key}.depth"] = (cfg.height, cfg.width, 1)
+        return out
+
+    @property
+    def observation_features(self) -> dict:
+        return {
+            **{f"widowx.{k}": v for k, v in self.widowx.observation_features.items()},
+            **{f"z1.{k}": v for k, v in self.z1.observation_features.items()},
+            **self._camera_features,
+        }
+
+    @property
+    def action_features(self) -> dict:
+        return {
+            **{f"widowx.{k}": v for k, v in self.widowx.action_features.items()},
+            **{f"z1.{k}": v for k, v in self.z1.action_features.items()},
+        }
+
+    @property
+    def is_connected(self) -> bool:
+        return self.widowx.is_connected and self.z1.is_connected
+
+    def connect(self, calibrate: bool = True) -> None:
+        if not self.is_calibrated:
+            logger.warning(
+                "%s: no calibration at %s; the arms' default placements are used",
+                self,
+                self.calibration_fpath,
+            )
+        try:
+            self.z1.connect(calibrate=False)
+            self.widowx.connect(calibrate=False)
+            self.cameras = make_cameras_from_configs(self.config.cameras)
+            for cam in self.cameras.values():
+                cam.connect()
+            self.configure()
+        except BaseException:
+            self.disconnect()  # leave nothing half connected
+            raise
+
+    def configure(self) -> None:
+        wx_model = get_robot_config(self.config.widowx_model)
+        wx_guard = self.widowx.arm_guard()
+        wx_guard = ArmGuard(
+            wx_model,
+            ArmGuardConfig(
+                max_step_rad=tuple(wx_guard.max_step),
+                workspace_min=self.config.widowx.workspace_min,
+                workspace_max=self.config.widowx.workspace_max,
+            ),
+            T_marker_base=wx_guard.T_marker_base if self.config.widowx.T_marker_base else None,
+            kinematics=RobotKinematics(wx_model),
+        )
+        guard = RigGuard(
+            {"widowx": wx_guard, "z1": self.z1.arm_guard()},
+            (("widowx", "z1"),),
+            min_clearance_m=self.config.min_clearance_m,
+        )
+        q = self._joints()
+        self.safe = SafeTargets(guard, q)
+
+    def _joints(self) -> dict[str, np.ndarray]:
+        wx, z1 = self.widowx.get_observation(), self.z1.get_observation()
+        return {
+            "widowx": np.array([wx[f"{j}.pos"] for j in ARM_JOINTS]),
+            "z1": np.array([z1[f"{j}.pos"] for j in Z1_D435.joint_names]),
+        }
+
+    def T_flange_cam(self) -> np.ndarray:
+        """The D435's optical frame on the Z1's flange: calibrated, else the model's nominal mount."""
+        if self.rig_calibration is not None:
+            return self.rig_calibration.transform("T_flange_cam")
+        kin = RobotKinematics(Z1_D435)
+        return np.linalg.inv(kin.forward(Z1_D435.home, link="link06")[0]) @ kin.forward(Z1_D435.home)[0]
+
+    def get_observation(self) -> dict:
+        obs = {f"widowx.{k}": v for k, v in self.widowx.get_observation().items()}
+        obs.update({f"z1.{k}": v for k, v in self.z1.get_observation().items()})
+        for key, cam in self.cameras.items():
+            obs[key] = cam.async_read()
+            if f"{key}.depth" in self._camera_features:
+                obs[f"{key}.depth"] = cam.read_depth()
+        return obs
+
+    def send_action(self, action: dict[str, float]) -> dict[str, float]:
+        """Both arms' targets, checked together (clearance included); refused: both hold (logged)."""
+        missing = [k for k in self.action_features if k not in action]
+        if missing:
+            raise KeyError(f"{self}: action lacks {missing}")
+        q = {
+            "widowx": np.array([action[f"widowx.{j}.pos"] for j in ARM_JOINTS]),
+            "z1": np.array([action[f"z1.{j}.pos"] for j in Z1_D435.joint_names]),
+        }
+        q_send, self.last_refusals = self.safe.step(q, q_currents=self._joints())
+        wx_action = {f"{j}.pos": float(v) for j, v in zip(ARM_JOINTS, q_send["widowx"], strict=True)}
+        wx_action["gripper.pos"] = float(action["widowx.gripper.pos"])
+        z1_action = {f"{j}.pos": float(v) for j, v in zip(Z1_D435.joint_names, q_send["z1"], strict=True)}
+        sent_z1 = self.z1.send_action(z1_action)
+        sent_wx = self.widowx.send_action(wx_action)
+        return {
+            **{f"widowx.{k}": v for k, v in sent_wx.items()},
+            **{f"z1.{k}": v for k, v in sent_z1.items()},
+        }
+
+    def disconnect(self) -> None:
+        for cam in self.cameras.values():
+            if cam.is_connected:
+                cam.disconnect()
+        self.widowx.disconnect()
+        if self.z1.is_connected:
+            self.z1.disconnect()
