@@ -1,26 +1,18 @@
-"""The widowx_ai robot through Trossen's unmodified driver against the trossen_arm_sim simulator.
-
-The simulator serves the controller's protocol on fixed ports (TCP 50001, UDP 50000), bound here to
-127.0.0.1 only; a lock file serialises test runs of several checkouts on one machine.
-"""
+"""The widowx_ai robot through Trossen's unmodified driver against the trossen_arm_sim simulator."""
 
 from __future__ import annotations
 
-import fcntl
 import os
 import signal
-import socket
-import subprocess
-import sys
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytest.importorskip("trossen_arm")
 pytest.importorskip("trossen_arm_sim")
+
+from hardware_sim import HOST, TCP_PORT, TOLERANCE_RAD, port_open, running_simulator
 
 from lerobot_egoavflow.hardware.widowx_ai import (
     ARM_JOINTS,
@@ -29,66 +21,11 @@ from lerobot_egoavflow.hardware.widowx_ai import (
     WidowXAIConfig,
 )
 
-HOST = "127.0.0.1"
-TCP_PORT = 50001
-START_TIMEOUT_S = 30.0
-TOLERANCE_RAD = 0.01  # the driver's position tolerance (get_joint_limits()[i].position_tolerance)
-
-
-def _port_open(port: int) -> bool:
-    try:
-        socket.create_connection((HOST, port), timeout=0.2).close()
-        return True
-    except OSError:
-        return False
-
 
 @pytest.fixture
 def simulator(tmp_path):
-    """A headless trossen_arm_sim on 127.0.0.1, stopped (killed if need be) after the test."""
-    lock = open(Path(tempfile.gettempdir()) / "lerobot_egoavflow_trossen_arm_sim.lock", "w")  # noqa: SIM115
-    deadline = time.monotonic() + 120.0
-    while True:  # another checkout's test may hold the simulator's fixed ports
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            break
-        except BlockingIOError:
-            if time.monotonic() > deadline:
-                pytest.fail("trossen_arm_sim ports held by another test run for 120 s")
-            time.sleep(0.5)
-    if _port_open(TCP_PORT):
-        pytest.fail(f"port {TCP_PORT} on {HOST} is taken by another program; the simulator needs it")
-    log = open(tmp_path / "sim.log", "w")  # noqa: SIM115
-    env = {**os.environ, "MUJOCO_GL": "egl"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "trossen_arm_sim", "--host", HOST, "--ws-port", "0"],
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env=env,
-        start_new_session=True,
-    )
-    try:
-        start = time.monotonic()
-        while not _port_open(TCP_PORT):
-            if proc.poll() is not None:
-                pytest.fail(
-                    f"trossen_arm_sim exited with {proc.returncode}: {(tmp_path / 'sim.log').read_text()}"
-                )
-            if time.monotonic() - start > START_TIMEOUT_S:
-                pytest.fail(f"trossen_arm_sim did not open {HOST}:{TCP_PORT} within {START_TIMEOUT_S} s")
-            time.sleep(0.1)
+    with running_simulator(tmp_path) as proc:
         yield proc
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        log.close()
-        fcntl.flock(lock, fcntl.LOCK_UN)
-        lock.close()
 
 
 def _robot(tmp_path, **kw) -> WidowXAI:
@@ -165,7 +102,7 @@ def test_killed_simulator_gives_a_clear_error_quickly(simulator, tmp_path):
 
 def test_no_controller_gives_a_clear_error(tmp_path):
     robot = WidowXAI(WidowXAIConfig(ip_address=HOST, calibration_dir=tmp_path, timeout_s=1.0))
-    if _port_open(TCP_PORT):
+    if port_open(TCP_PORT):
         pytest.skip("a controller answers on 127.0.0.1")
     start = time.monotonic()
     with pytest.raises(RobotConnectionError, match=r"no WidowX AI controller answers at 127\.0\.0\.1"):
