@@ -108,3 +108,18 @@ def test_no_controller_gives_a_clear_error(tmp_path):
     with pytest.raises(RobotConnectionError, match=r"no WidowX AI controller answers at 127\.0\.0\.1"):
         robot.connect()
     assert time.monotonic() - start < 5.0
+
+
+def test_workspace_box_needs_a_kinematic_model_and_guards_with_it(tmp_path):
+    with pytest.raises(ValueError, match="workspace box needs kinematic_model"):
+        WidowXAIConfig(workspace_min=(0, 0, 0), workspace_max=(1, 1, 1))
+    # The WidowX 250 model stands in for the WidowX AI's here: the box is checked on its FK.
+    cfg = WidowXAIConfig(
+        calibration_dir=tmp_path,
+        kinematic_model="wx250s",
+        workspace_min=(-1, -1, -1),
+        workspace_max=(1, 1, -0.5),
+    )
+    guard = WidowXAI(cfg).arm_guard()
+    (r,) = guard.check(guard.robot_config.home)
+    assert r.check == "workspace" and "z =" in r.reason
