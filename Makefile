@@ -1,12 +1,13 @@
 # Two entry points (see README): `make demo` runs the main job, `make test` runs the tests.
 # Each creates the virtual environment when it is missing. The environment lives outside the clone,
-# keyed by the hash of pyproject.toml, so a change of dependencies always gets a fresh one.
+# keyed by the hash of pyproject.toml and constraints.txt (the exact versions the tests pass with), so a
+# change of dependencies or of a tested version always gets a fresh one.
 
 SHELL := /bin/bash
 # The first Python 3.12 that actually runs (a pyenv shim may exist but refuse to run).
 PYTHON312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python3.12; do \
   "$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { command -v "$$p"; break; }; done)
-VENV_KEY := $(shell sha256sum pyproject.toml | cut -c1-16)
+VENV_KEY := $(shell cat pyproject.toml constraints.txt | sha256sum | cut -c1-16)
 VENV ?= $(HOME)/.cache/lerobot-egoavflow/venv-$(VENV_KEY)
 PY := $(VENV)/bin/python
 # torchcodec needs FFmpeg's shared libraries; the venv step installs them (Debian) when missing.
@@ -15,7 +16,7 @@ export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: venv demo test lint bench ffmpeg print-venv
+.PHONY: venv demo test test-fast lint bench ffmpeg print-venv constraints
 
 # The key already changes with pyproject.toml, so no timestamp prerequisite (a touch must not rebuild).
 $(VENV)/.complete:
@@ -24,7 +25,7 @@ $(VENV)/.complete:
 	rm -rf "$(VENV)"
 	"$(PYTHON312)" -m venv "$(VENV)"
 	"$(PY)" -m pip install -q --upgrade pip
-	"$(PY)" -m pip install -q ".[test]"
+	"$(PY)" -m pip install -q -c constraints.txt ".[test]"
 	touch "$@"
 
 # Point the venv at this checkout (editable, no dependency resolution: seconds).
@@ -49,6 +50,17 @@ demo: venv
 test: venv
 	@"$(PY)" -m pytest -q -p no:cacheprovider tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests"; exit 1; fi; exit $$rc
+
+# The tests without the end-to-end and subprocess ones (marked slow): under 2 minutes on 2 cores.
+test-fast: venv
+	@"$(PY)" -m pytest -q -p no:cacheprovider -m "not slow" tests; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests"; exit 1; fi; exit $$rc
+
+# Record the venv's versions as the tested ones (after `make test` passed on a new resolution).
+constraints: venv
+	@{ sed -n '/^#/p;/^#/!q' constraints.txt; \
+	  "$(PY)" -m pip freeze --exclude-editable --exclude lerobot_policy_egoavflow; } > constraints.txt.new
+	@mv constraints.txt.new constraints.txt
 
 print-venv:
 	@echo "$(VENV)"

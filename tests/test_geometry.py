@@ -14,6 +14,7 @@ from lerobot_egoavflow.geometry import (
     camera_pose9_to_transform,
     gripper_pose10_from_transform,
     gripper_pose10_to_transform,
+    interpolate_rotation,
     invert_transform,
     make_transform,
     matrix_to_quat_xyzw,
@@ -131,3 +132,138 @@ def test_pixel_rays_point_through_pixels():
     uv, _ = cam.project(rays)
     np.testing.assert_allclose(uv[5, 7], [7, 5], atol=1e-12)
     np.testing.assert_allclose(rays[..., 2], 1.0)
+
+
+# The hand-written formulas se3.py used before it called scipy's Rotation: the reference the scipy
+# versions must reproduce (within 1e-12), near the identity and near half turns included.
+
+
+def _old_quat_xyzw_to_matrix(q):
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def _old_matrix_to_quat_xyzw(R):
+    """Shepperd's method, the largest of the four squared components first; ``w >= 0``."""
+    out = []
+    for r in R.reshape(-1, 3, 3):
+        tr = np.trace(r)
+        k = int(np.argmax([tr, r[0, 0], r[1, 1], r[2, 2]]))
+        if k == 0:
+            s = np.sqrt(1.0 + tr) * 2
+            q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4]
+        else:
+            i = k - 1
+            j, m = (i + 1) % 3, (i + 2) % 3
+            s = np.sqrt(1.0 + r[i, i] - r[j, j] - r[m, m]) * 2
+            q = [0.0] * 4
+            q[i], q[j], q[m] = s / 4, (r[i, j] + r[j, i]) / s, (r[i, m] + r[m, i]) / s
+            q[3] = (r[m, j] - r[j, m]) / s
+        q = np.asarray(q) * (-1.0 if q[3] < 0 else 1.0)
+        out.append(q / np.linalg.norm(q))
+    return np.reshape(out, (*R.shape[:-2], 4))
+
+
+def _old_rotvec_to_matrix(w):
+    """Rodrigues' formula with its Taylor series below 1e-8 rad."""
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = np.zeros((*w.shape[:-1], 3, 3))
+    K[..., 0, 1], K[..., 0, 2] = -w[..., 2], w[..., 1]
+    K[..., 1, 0], K[..., 1, 2] = w[..., 2], -w[..., 0]
+    K[..., 2, 0], K[..., 2, 1] = -w[..., 1], w[..., 0]
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def _hard_rotvecs(rng, n):
+    """Random axes at angles spread over (0, pi], tiny angles and angles within 1e-9 of pi."""
+    axes = rng.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    angles = np.concatenate(
+        [
+            rng.uniform(0.0, np.pi, n // 4),
+            10.0 ** rng.uniform(-12, -3, n // 4),
+            np.pi - 10.0 ** rng.uniform(-12, -3, n // 4),
+            np.full(n - 3 * (n // 4), np.pi),
+        ]
+    )
+    return axes * angles[:, None]
+
+
+def test_scipy_rotations_match_the_hand_written_formulas():
+    rng = np.random.default_rng(7)
+    w = _hard_rotvecs(rng, 4000)
+    R = rotvec_to_matrix(w)
+    np.testing.assert_allclose(R, _old_rotvec_to_matrix(w), rtol=0, atol=1e-12)
+    q = matrix_to_quat_xyzw(R)
+    q_old = _old_matrix_to_quat_xyzw(R)
+    assert np.all(q[:, 3] >= 0)
+    # At exactly w = 0 (half turns) q and -q both have w >= 0: the sign is free there.
+    half_turn = np.abs(q_old[:, 3]) < 1e-12
+    np.testing.assert_allclose(q[~half_turn], q_old[~half_turn], rtol=0, atol=1e-12)
+    sign = np.sign(np.sum(q[half_turn] * q_old[half_turn], axis=-1, keepdims=True))
+    np.testing.assert_allclose(q[half_turn], sign * q_old[half_turn], rtol=0, atol=1e-12)
+    q_any = rng.normal(size=(1000, 4)) * rng.uniform(0.1, 10.0, (1000, 1))  # not normalised
+    np.testing.assert_allclose(
+        quat_xyzw_to_matrix(q_any), _old_quat_xyzw_to_matrix(q_any), rtol=0, atol=1e-12
+    )
+
+
+def test_rotation_helpers_keep_batch_shapes():
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=(4, 5, 3))
+    R = rotvec_to_matrix(w)
+    assert R.shape == (4, 5, 3, 3) and matrix_to_quat_xyzw(R).shape == (4, 5, 4)
+    np.testing.assert_allclose(quat_xyzw_to_matrix(matrix_to_quat_xyzw(R)), R, atol=1e-12)
+    assert rotvec_to_matrix(np.zeros((0, 3))).shape == (0, 3, 3)
+    assert rotvec_to_matrix(w[0, 0]).shape == (3, 3) and matrix_to_quat_xyzw(R[0, 0]).shape == (4,)
+
+
+def _old_interp_rotation(R_a, R_b, s):
+    """The axis from the relative rotation's skew part (unstable near half turns, not tested there)."""
+    R_rel = R_a.T @ R_b
+    angle = np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1.0, 1.0))
+    if angle < 1e-9:
+        return R_a
+    axis = np.array([R_rel[2, 1] - R_rel[1, 2], R_rel[0, 2] - R_rel[2, 0], R_rel[1, 0] - R_rel[0, 1]])
+    axis /= max(np.linalg.norm(axis), 1e-12)
+    return R_a @ _old_rotvec_to_matrix(axis * angle * s)
+
+
+def test_interpolate_rotation_follows_the_geodesic():
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        R_a = rotvec_to_matrix(rng.normal(size=3))
+        angle = rng.uniform(0.01, 3.0)
+        axis = rng.normal(size=3)
+        R_b = R_a @ rotvec_to_matrix(axis / np.linalg.norm(axis) * angle)
+        s = rng.uniform()
+        R_s = interpolate_rotation(R_a, R_b, s)
+        np.testing.assert_allclose(
+            R_s, R_a @ rotvec_to_matrix(axis / np.linalg.norm(axis) * angle * s), atol=1e-12
+        )
+        # The old formula's arccos loses ~1e-8 rad near small angles: compare to 1e-7 there.
+        np.testing.assert_allclose(
+            R_s, _old_interp_rotation(R_a, R_b, s), atol=1e-12 if angle > 0.1 else 1e-7
+        )
+    np.testing.assert_allclose(interpolate_rotation(R_a, R_b, 0.0), R_a, atol=1e-12)
+    np.testing.assert_allclose(interpolate_rotation(R_a, R_b, 1.0), R_b, atol=1e-12)
+    assert interpolate_rotation(R_a, R_b, np.linspace(0, 1, 5)).shape == (5, 3, 3)
+    # A half turn less 1e-6: the skew part nearly vanishes, slerp still moves along the short way.
+    R_b = rotvec_to_matrix(np.array([0.0, 0.0, np.pi - 1e-6]))
+    np.testing.assert_allclose(
+        interpolate_rotation(np.eye(3), R_b, 0.5),
+        rotvec_to_matrix(np.array([0.0, 0.0, (np.pi - 1e-6) / 2])),
+        atol=1e-9,
+    )

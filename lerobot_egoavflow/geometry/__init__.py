@@ -21,6 +21,7 @@ from lerobot_egoavflow.geometry.pose_vector import (
 )
 from lerobot_egoavflow.geometry.rotation6d import matrix_to_rot6d, rot6d_to_matrix
 from lerobot_egoavflow.geometry.se3 import (
+    interpolate_rotation,
     invert_transform,
     make_transform,
     matrix_to_quat_xyzw,
@@ -39,6 +40,7 @@ __all__ = [
     "camera_pose9_to_transform",
     "gripper_pose10_from_transform",
     "gripper_pose10_to_transform",
+    "interpolate_rotation",
     "invert_transform",
     "make_transform",
     "matrix_to_quat_xyzw",

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 
 def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -47,105 +48,39 @@ def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
 
 
 def quat_xyzw_to_matrix(q_xyzw: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``(..., 4)`` in ``x, y, z, w`` order to a rotation matrix; normalises first."""
-    q = np.asarray(q_xyzw, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    R = np.empty((*q.shape[:-1], 3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - z * w)
-    R[..., 0, 2] = 2 * (x * z + y * w)
-    R[..., 1, 0] = 2 * (x * y + z * w)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - x * w)
-    R[..., 2, 0] = 2 * (x * z - y * w)
-    R[..., 2, 1] = 2 * (y * z + x * w)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    """Quaternions ``(..., 4)`` in ``x, y, z, w`` order to rotation matrices; normalises first."""
+    return Rotation.from_quat(np.asarray(q_xyzw, dtype=np.float64)).as_matrix()
 
 
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``(..., 3, 3)`` to a unit quaternion ``(x, y, z, w)`` with ``w >= 0``.
+    """Rotation matrices ``(..., 3, 3)`` to unit quaternions ``(x, y, z, w)`` with ``w >= 0``.
 
-    Shepperd's method: pick the largest of the four squared components for numerical stability.
+    A matrix that is not quite orthonormal gives the quaternion of the nearest rotation.
     """
-    R = np.asarray(R, dtype=np.float64)
-    m = R.reshape(-1, 3, 3)
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=-1)
-    k = np.argmax(cand, axis=-1)
-    q = np.empty((m.shape[0], 4))
-    for case in range(4):
-        sel = k == case
-        if not np.any(sel):
-            continue
-        r = m[sel]
-        if case == 0:
-            s = np.sqrt(1.0 + tr[sel]) * 2
-            q[sel] = np.stack(
-                [
-                    (r[:, 2, 1] - r[:, 1, 2]) / s,
-                    (r[:, 0, 2] - r[:, 2, 0]) / s,
-                    (r[:, 1, 0] - r[:, 0, 1]) / s,
-                    s / 4,
-                ],
-                axis=-1,
-            )
-        elif case == 1:
-            s = np.sqrt(1.0 + r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2]) * 2
-            q[sel] = np.stack(
-                [
-                    s / 4,
-                    (r[:, 0, 1] + r[:, 1, 0]) / s,
-                    (r[:, 0, 2] + r[:, 2, 0]) / s,
-                    (r[:, 2, 1] - r[:, 1, 2]) / s,
-                ],
-                axis=-1,
-            )
-        elif case == 2:
-            s = np.sqrt(1.0 + r[:, 1, 1] - r[:, 0, 0] - r[:, 2, 2]) * 2
-            q[sel] = np.stack(
-                [
-                    (r[:, 0, 1] + r[:, 1, 0]) / s,
-                    s / 4,
-                    (r[:, 1, 2] + r[:, 2, 1]) / s,
-                    (r[:, 0, 2] - r[:, 2, 0]) / s,
-                ],
-                axis=-1,
-            )
-        else:
-            s = np.sqrt(1.0 + r[:, 2, 2] - r[:, 0, 0] - r[:, 1, 1]) * 2
-            q[sel] = np.stack(
-                [
-                    (r[:, 0, 2] + r[:, 2, 0]) / s,
-                    (r[:, 1, 2] + r[:, 2, 1]) / s,
-                    s / 4,
-                    (r[:, 1, 0] - r[:, 0, 1]) / s,
-                ],
-                axis=-1,
-            )
-    q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    return q.reshape((*R.shape[:-2], 4))
+    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
+    return q * np.where(q[..., 3:4] < 0, -1.0, 1.0)
 
 
 def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """Axis-angle vectors ``(..., 3)`` (angle = norm, radians) to rotation matrices (Rodrigues)."""
-    w = np.asarray(rotvec, dtype=np.float64)
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = np.zeros((*w.shape[:-1], 3, 3))
-    K[..., 0, 1], K[..., 0, 2] = -w[..., 2], w[..., 1]
-    K[..., 1, 0], K[..., 1, 2] = w[..., 2], -w[..., 0]
-    K[..., 2, 0], K[..., 2, 1] = -w[..., 1], w[..., 0]
-    small = theta < 1e-8
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
-    return np.eye(3) + a * K + b * (K @ K)
+    """Axis-angle vectors ``(..., 3)`` (angle = norm, radians) to rotation matrices."""
+    return Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
+
+
+def interpolate_rotation(R_a: np.ndarray, R_b: np.ndarray, s: float | np.ndarray) -> np.ndarray:
+    """The rotation a fraction ``s`` (scalar or ``(K,)``) of the geodesic from ``R_a`` to ``R_b``."""
+    ends = Rotation.from_matrix(
+        np.stack([np.asarray(R_a, dtype=np.float64), np.asarray(R_b, dtype=np.float64)])
+    )
+    return Slerp([0.0, 1.0], ends)(s).as_matrix()
 
 
 def rotation_angle(R_a: np.ndarray, R_b: np.ndarray | None = None) -> np.ndarray:
-    """Geodesic angle (radians) of ``R_a`` or, with ``R_b``, of the relative rotation ``R_a^T R_b``."""
+    """Geodesic angle (radians) of ``R_a`` or, with ``R_b``, of the relative rotation ``R_a^T R_b``.
+
+    The trace formula rather than ``Rotation.from_matrix(R).magnitude()``: the pairwise batches of
+    the marker-frame consensus are 5x faster without scipy's re-orthonormalisation, and the angles
+    compared there are degrees, far above the formula's ~1e-8 rad resolution near zero.
+    """
     R = np.asarray(R_a, dtype=np.float64)
     if R_b is not None:
         R = np.swapaxes(R, -1, -2) @ np.asarray(R_b, dtype=np.float64)

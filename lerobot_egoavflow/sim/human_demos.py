@@ -34,6 +34,7 @@ from lerobot_egoavflow.board import BoardSpec
 from lerobot_egoavflow.conversion.raw_format import RawEpisode
 from lerobot_egoavflow.geometry.camera import D435_COLOR, PinholeCamera
 from lerobot_egoavflow.geometry.se3 import (
+    interpolate_rotation,
     invert_transform,
     make_transform,
     rotvec_to_matrix,
@@ -516,12 +517,5 @@ class HumanDemoGenerator:
 
 def _interp_pose(T_a: np.ndarray, T_b: np.ndarray, s: float) -> np.ndarray:
     """Pose between two poses (linear position, geodesic rotation)."""
-    R_rel = T_a[:3, :3].T @ T_b[:3, :3]
-    angle = np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1.0, 1.0))
-    if angle < 1e-9:
-        R = T_a[:3, :3]
-    else:
-        axis = np.array([R_rel[2, 1] - R_rel[1, 2], R_rel[0, 2] - R_rel[2, 0], R_rel[1, 0] - R_rel[0, 1]])
-        axis /= max(np.linalg.norm(axis), 1e-12)
-        R = T_a[:3, :3] @ rotvec_to_matrix(axis * angle * s)
+    R = interpolate_rotation(T_a[:3, :3], T_b[:3, :3], s)
     return make_transform(R, (1 - s) * T_a[:3, 3] + s * T_b[:3, 3])
