@@ -113,24 +113,6 @@ def _encoders(writer: WriterOptions):
     return RGBEncoderConfig(**rgb_kwargs), depth
 
 
-def _wait_for_encoder(dataset) -> None:
-    """Block while a streaming-encoder queue is full.
-
-    LeRobot's streaming encoder drops frames when its queue stays full for 0.1 s (right for live
-    recording); an offline conversion must never drop one, so it waits instead.
-    """
-    encoder = getattr(dataset.writer, "_streaming_encoder", None)
-    queues = getattr(encoder, "_frame_queues", {}) if encoder is not None else {}
-    for q in queues.values():
-        while q.full():
-            time.sleep(0.001)
-
-
-def _dropped_frames(dataset) -> int:
-    encoder = getattr(dataset.writer, "_streaming_encoder", None)
-    return int(sum(getattr(encoder, "_dropped_frames", {}).values())) if encoder is not None else 0
-
-
 def _video_frame_counts(root: Path) -> dict[str, int]:
     import av
 
@@ -157,6 +139,8 @@ def write_episode_dataset(
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_egoavflow import lerobot_compat
+
     rgb_encoder, depth_encoder = _encoders(writer)
     dataset = LeRobotDataset.create(
         repo_id,
@@ -172,13 +156,15 @@ def write_episode_dataset(
     )
     try:
         for frame in episode.frames(video=writer.video, depth=writer.depth):
-            _wait_for_encoder(dataset)
+            # LeRobot's streaming encoder drops frames when its queue stays full for 0.1 s (right for
+            # live recording); an offline conversion must never drop one, so it waits instead.
+            lerobot_compat.wait_for_streaming_encoder(dataset)
             dataset.add_frame(frame)
             if on_frame is not None:
                 on_frame()
-        if _dropped_frames(dataset):
-            raise RuntimeError(f"the video encoder dropped {_dropped_frames(dataset)} frames")
-        with _no_needless_image_embedding():
+        if dropped := lerobot_compat.dropped_video_frames(dataset):
+            raise RuntimeError(f"the video encoder dropped {dropped} frames")
+        with lerobot_compat.skip_image_embedding_without_images():
             dataset.save_episode()
     finally:
         dataset.finalize()
@@ -555,74 +541,23 @@ def write_dataset(
     return report
 
 
-@contextlib.contextmanager
-def _no_needless_image_embedding():
-    """Skip LeRobot's per-row image embedding pass over tables that hold no image (ours never do).
-
-    LeRobot 0.6.1 runs ``embed_images`` (a row-by-row ``datasets.map``) on every episode table it
-    saves and on every data file it merges, whatever the features; with videos and arrays only it
-    changes nothing but costs about 1 ms per frame each time. Tables with an image feature still go
-    through it. Everything else is LeRobot's code.
-    """
-    from datasets.features.features import require_storage_embed
-    from lerobot.datasets import dataset_writer as lerobot_writer
-    from lerobot.datasets import io_utils
-
-    original = io_utils.embed_images
-
-    def embed_images(dataset):
-        if any(require_storage_embed(f) for f in dataset.features.values()):
-            return original(dataset)
-        return dataset
-
-    modules = [m for m in (io_utils, lerobot_writer) if getattr(m, "embed_images", None) is original]
-    for m in modules:
-        m.embed_images = embed_images
-    try:
-        yield
-    finally:
-        for m in modules:
-            m.embed_images = original
-
-
-@contextlib.contextmanager
-def _typed_data_parquet(features: dict[str, dict[str, Any]]):
-    """Let ``aggregate_datasets`` write multi-dimensional features such as ``observation.flow (N, 4)``.
-
-    LeRobot 0.6.1's aggregation rebuilds data parquet files from pandas with ``pa.Table.from_pandas``
-    without a schema, which cannot infer nested 2-D arrays (ArrowTypeError). Within this context it
-    uses LeRobot's own typed writer instead (the one it uses for image datasets, which builds the
-    table from the dataset features); everything else is LeRobot's code.
-    """
-    from lerobot.datasets import aggregate
-    from lerobot.datasets.feature_utils import get_hf_features_from_features
-    from lerobot.datasets.io_utils import to_parquet_with_hf_images
-
-    hf_features = get_hf_features_from_features(features)
-    original = aggregate.to_parquet_one_row_group_per_episode
-
-    def to_parquet(df, path) -> None:
-        if set(df.columns) != set(hf_features):
-            return original(df, path)
-        to_parquet_with_hf_images(df, path, features=hf_features)  # typed by the features, per episode
-
-    aggregate.to_parquet_one_row_group_per_episode = to_parquet
-    try:
-        yield
-    finally:
-        aggregate.to_parquet_one_row_group_per_episode = original
-
-
 def _merge(repo_id: str, sources: list[Path], merged: Path, expected_frames: int) -> None:
     """Aggregate ``sources`` into ``merged`` and load it back to check that nothing is missing."""
     from lerobot.datasets.aggregate import aggregate_datasets
     from lerobot.datasets.io_utils import load_info
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_egoavflow import lerobot_compat
+
     if merged.exists():
         shutil.rmtree(merged)
     features = load_info(sources[0]).features  # info.json only (the full metadata loads in ~0.3 s)
-    with _typed_data_parquet(features), _no_needless_image_embedding():
+    # LeRobot's aggregation cannot write 2-D array features untyped, and would embed images into
+    # tables that hold none (see lerobot_compat).
+    with (
+        lerobot_compat.typed_parquet_in_aggregation(features),
+        lerobot_compat.skip_image_embedding_without_images(),
+    ):
         aggregate_datasets(
             repo_ids=[f"{repo_id}-part{i}" for i in range(len(sources))],
             aggr_repo_id=repo_id,

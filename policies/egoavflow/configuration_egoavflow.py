@@ -9,7 +9,6 @@ Importing this module also makes LeRobot's training dataset skip the video the p
 
 from __future__ import annotations
 
-import functools
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -17,6 +16,7 @@ from typing import Any
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
 
+from lerobot_egoavflow import lerobot_compat
 from lerobot_egoavflow.features import ACTION, ACTION_DIM, CAMERA_POSE, DEPTH, FLOW, STATE
 from lerobot_egoavflow.geometry.pose_vector import CAMERA_POSE_DIM, GRIPPER_POSE_DIM
 
@@ -263,28 +263,16 @@ def drop_unused_video_features(dataset: Any) -> list[str]:
     return video_keys
 
 
-def _install_video_free_training_datasets() -> None:
-    """Wrap ``lerobot.datasets.factory.make_dataset`` so ``lerobot-train --policy.type=egoavflow`` reads
-    no video (LeRobot has no option to leave video features out) and serves its items from memory
-    (:mod:`.frame_cache`). Other policies are unaffected."""
-    import lerobot.datasets.factory as factory
-
+def _video_free_training_dataset(cfg, dataset):
+    """``lerobot-train --policy.type=egoavflow`` reads no video (LeRobot has no option to leave video
+    features out) and serves its items from memory (:mod:`.frame_cache`). Other policies are
+    unaffected."""
     from .frame_cache import cache_frames
 
-    if getattr(factory.make_dataset, "_egoavflow_video_free", False):
-        return
-    make_dataset = factory.make_dataset
-
-    @functools.wraps(make_dataset)
-    def make_dataset_without_unused_video(cfg):
-        dataset = make_dataset(cfg)
-        if isinstance(getattr(cfg, "trainable_config", None), EgoAVFlowConfig):
-            drop_unused_video_features(dataset)
-            dataset = cache_frames(dataset)
-        return dataset
-
-    make_dataset_without_unused_video._egoavflow_video_free = True
-    factory.make_dataset = make_dataset_without_unused_video
+    if isinstance(getattr(cfg, "trainable_config", None), EgoAVFlowConfig):
+        drop_unused_video_features(dataset)
+        dataset = cache_frames(dataset)
+    return dataset
 
 
-_install_video_free_training_datasets()
+lerobot_compat.add_training_dataset_hook(_video_free_training_dataset)

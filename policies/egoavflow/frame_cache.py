@@ -24,13 +24,10 @@ class FrameCache(Dataset):
     """``dataset``'s items from tensors held in memory; every other attribute is ``dataset``'s."""
 
     def __init__(self, dataset: Any):
-        reader = dataset._ensure_reader()
-        if reader.hf_dataset is None:
-            reader.load_and_activate()
-        table = reader.hf_dataset.with_format("torch")[:]  # every column, as one tensor each
+        table = dataset.hf_dataset.with_format("torch")[:]  # every column, as one tensor each
         self._dataset = dataset
         self._columns: dict[str, torch.Tensor] = dict(table)
-        self._delta_indices: dict[str, list[int]] = dict(reader.delta_indices or {})
+        self._delta_indices: dict[str, list[int]] = dict(dataset.reader.delta_indices or {})
         episodes = dataset.meta.episodes
         index = self._columns["index"]
         if not torch.equal(index, torch.arange(len(index))):
@@ -65,12 +62,13 @@ class FrameCache(Dataset):
 def cache_frames(dataset: Any) -> Any:
     """``FrameCache(dataset)`` where it applies (a ``LeRobotDataset`` without video features or
     image transforms, not filtered to some episodes); otherwise ``dataset`` unchanged."""
-    meta, reader = getattr(dataset, "meta", None), getattr(dataset, "reader", None)
-    if meta is None or reader is None or not hasattr(dataset, "_ensure_reader"):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if not isinstance(dataset, LeRobotDataset) or dataset.reader is None:
         return dataset
-    if meta.video_keys or getattr(meta, "image_keys", None) or getattr(reader, "_image_transforms", None):
+    if dataset.meta.video_keys or dataset.meta.image_keys or dataset.image_transforms is not None:
         return dataset
-    if getattr(reader, "_absolute_to_relative_idx", None) is not None:
+    if dataset.absolute_to_relative_idx is not None:  # filtered to some episodes
         return dataset
     try:
         cached = FrameCache(dataset)
