@@ -210,6 +210,7 @@ def _png_ok(path):
     assert image[..., :3].std() > 0.02, f"{path} is blank"
 
 
+@pytest.mark.slow
 def test_quick_benchmark_writes_every_output(quick_run):
     out = quick_run
     results = json.loads((out / "results.json").read_text())
@@ -325,6 +326,7 @@ class _ReplayPolicy:
 
 
 @pytest.mark.parametrize("hold", [False, True])
+@pytest.mark.slow
 def test_training_fit_has_known_answers(quick_run, hold):
     import lerobot_egoavflow.policies.egoavflow as egoavflow_policies
 
@@ -348,6 +350,7 @@ def test_training_fit_has_known_answers(quick_run, hold):
     assert fit["mean_position_baseline_m"] > 0 and fit["samples"] >= 1
 
 
+@pytest.mark.slow
 def test_quick_coverage_is_consistent_with_the_raw_visibility(quick_run):
     results = json.loads((quick_run / "results.json").read_text())
     summary = results["tasks"][TASK]["coverage"]
@@ -379,6 +382,7 @@ def test_fixed_view_visibility_is_the_envs_own_for_its_camera():
         assert ours.tolist() == env.visibility(points, env.T_world_cam()).tolist()
 
 
+@pytest.mark.slow
 def test_quick_benchmark_resumes_and_refuses_other_settings(quick_run):
     out = quick_run
     eval_dir = out / TASK / "eval"
@@ -414,6 +418,7 @@ def test_evaluation_threads_default_to_the_stages_setting(monkeypatch):
         evaluation_threads(0)
 
 
+@pytest.mark.slow
 def test_oracle_tracking_feeds_the_policy_the_true_points_and_h_sets_the_replanning(quick_run):
     from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
 
@@ -439,6 +444,7 @@ def test_oracle_tracking_feeds_the_policy_the_true_points_and_h_sets_the_replann
         benchmark.PolicyRunner(model, env, n_action_steps=25)
 
 
+@pytest.mark.slow
 def test_evaluation_variant_writes_its_own_records_and_tables(quick_run):
     out = quick_run
     config_json = (out / "config.json").read_bytes()
@@ -484,6 +490,7 @@ def test_evaluation_variant_writes_its_own_records_and_tables(quick_run):
     assert json.loads((out / "results.json").read_text())["variant"] is None
 
 
+@pytest.mark.slow
 def test_viz_of_a_results_folder_replays_the_folders_episode(quick_run, tmp_path, capsys):
     """``egoavflow-viz --results`` runs the folder's episode of a seed: its policy, episode length
     and WidowX start pose, so the recording shows what the benchmark scored."""

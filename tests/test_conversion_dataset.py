@@ -140,6 +140,7 @@ def test_dataset_loads_with_the_documented_shapes(dataset_root, raw, columns):
     assert all(e["board_detection_rate"] > 0.8 and not e["warnings"] for e in report["episodes"])
 
 
+@pytest.mark.slow
 def test_lerobot_dataset_viz_runs_on_the_output(dataset_root, tmp_path):
     exe = Path(sys.executable).parent / "lerobot-dataset-viz"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}

@@ -136,6 +136,7 @@ def test_bad_episode_gets_one_clear_error(template, tmp_path, case):
         assert part in message, (part, message)
 
 
+@pytest.mark.slow
 def test_cli_skips_bad_episodes_converts_the_rest_and_exits_nonzero(template, tmp_path, capsys):
     raw = _copy(template, tmp_path / "raw")
     shutil.copytree(template / "episode_001", raw / "episode_001b_bad")

@@ -3,6 +3,7 @@ lerobot-train -> lerobot-eval (SVDD and prior view sampling) in the simulated sc
 
 import json
 
+import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_egoavflow.experiments import demo
@@ -10,6 +11,7 @@ from lerobot_egoavflow.experiments.benchmark import demonstration_start_pose
 from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
 
 
+@pytest.mark.slow
 def test_main_job_runs_end_to_end(tmp_path):
     work = tmp_path / "demo"
     rc = demo.main(
@@ -37,7 +39,10 @@ def test_main_job_runs_end_to_end(tmp_path):
     summary = json.loads((work / "summary.json").read_text())
     assert len(summary) == 2
     for metrics in summary.values():
-        assert 0.0 <= metrics["pc_success"] <= 100.0
+        # One episode: it succeeded or not; R_vis (the share of query points in view) is at most 1 a step.
+        assert metrics["n_episodes"] == 1 and metrics["pc_success"] in (0.0, 100.0)
+        best_step = metrics["avg_max_reward"]
+        assert 0.0 < best_step <= 1.0 and best_step <= metrics["avg_sum_reward"]
     # lerobot-eval parsed the demonstrations' start pose into its env config (printed in its log).
     start, _ = demonstration_start_pose(work / "dataset", demo.REPO_ID)
     for mode in ("svdd", "prior"):

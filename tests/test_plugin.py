@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 
 def _run_isolated(code: str, tmp_path: Path) -> str:
     """Run ``code`` in a fresh interpreter outside the checkout, so only the installed package counts."""
@@ -22,6 +24,7 @@ def test_distribution_name_is_discoverable():
     assert dist.metadata["Name"] == "lerobot_policy_egoavflow"
 
 
+@pytest.mark.slow
 def test_register_third_party_plugins_imports_and_registers(tmp_path):
     code = (
         "import json, sys\n"

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from policy_dataset import make_policy_dataset
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
@@ -27,6 +28,7 @@ def _step(checkpoint: Path) -> int:
     return json.loads((checkpoint / "training_state" / "training_step.json").read_text())["step"]
 
 
+@pytest.mark.slow
 def test_lerobot_train_runs_checkpoints_and_resumes(tmp_path):
     root = tmp_path / "dataset"
     make_policy_dataset(root, n_episodes=2, n_frames=30, video=True)

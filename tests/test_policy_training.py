@@ -59,6 +59,7 @@ def trained_small_policy(tmp_path_factory):
         torch.set_num_threads(threads)
 
 
+@pytest.mark.slow
 def test_small_preset_loss_halves_within_300_steps(trained_small_policy):
     initial, final = trained_small_policy["initial"], trained_small_policy["final"]
     figures = {k: f"{initial[k]:.3f} -> {final[k]:.3f} ({final[k] / initial[k]:.0%})" for k in initial}
@@ -67,6 +68,7 @@ def test_small_preset_loss_halves_within_300_steps(trained_small_policy):
         assert final[key] < 0.5 * initial[key], figures
 
 
+@pytest.mark.slow
 def test_sampled_chunks_reproduce_the_training_trajectories(trained_small_policy):
     """What the policy executes: DDIM samples of pi_r, not the loss, must match the demonstrations.
 

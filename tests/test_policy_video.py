@@ -38,6 +38,7 @@ def test_lerobot_alone_would_decode_the_video_for_every_delta(video_root):
     assert item[IMAGE].shape[0] == 27
 
 
+@pytest.mark.slow
 def test_egoavflow_training_dataset_decodes_no_video(video_root, monkeypatch):
     cfg = train_config(video_root, EgoAVFlowConfig(preset="small", device="cpu"))
     dataset = factory.make_dataset(cfg)

@@ -13,6 +13,7 @@ from lerobot_egoavflow.sim.tasks import TASK_NAMES
 
 torch.set_num_threads(1)
 SEEDS = (1000, 1001)
+pytestmark = pytest.mark.slow  # every test here runs an episode or builds a task env (15-30 s)
 
 
 @pytest.fixture(scope="module", params=TASK_NAMES)

@@ -141,6 +141,7 @@ def random_scene(rng, T=3, N=5):
     return scene, robot_tv3, robot.faces, q, T_cam
 
 
+@pytest.mark.slow
 def test_r_vis_matches_brute_force_on_1000_random_scenes():
     rng = np.random.default_rng(1234)
     config = RewardConfig(n_perturb=2, sigma_pos=0.05, sigma_rot=0.2, margin_px=3.0, surface_eps=EPS)

@@ -138,6 +138,7 @@ def _save_untrained_policy(env, path):
     post.save_pretrained(path)
 
 
+@pytest.mark.slow
 def test_viz_writes_a_rerun_recording_and_a_replan_snapshot(env, tmp_path, capsys):
     from rerun.experimental import RrdReader
 
