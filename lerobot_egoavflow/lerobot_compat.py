@@ -84,15 +84,15 @@ def add_training_dataset_hook(hook: Callable[[Any, Any], Any]) -> None:
     """Pass every dataset LeRobot's ``make_dataset(cfg)`` builds through ``hook(cfg, dataset)``.
 
     Hooks run in the order added; adding a hook of the same qualified name again replaces it (a
-    reloaded module does not stack a second copy).
+    reloaded module does not stack a second copy). LeRobot's function is wrapped once, on the first
+    call.
     """
     global _make_dataset_original
     _dataset_hooks[f"{hook.__module__}.{hook.__qualname__}"] = hook
-    if _make_dataset_original is not None and lerobot_factory.make_dataset is _make_dataset_with_hooks:
-        return
-    _make_dataset_original = lerobot_factory.make_dataset
-    functools.update_wrapper(_make_dataset_with_hooks, _make_dataset_original)
-    lerobot_factory.make_dataset = _make_dataset_with_hooks
+    if _make_dataset_original is None:
+        _make_dataset_original = lerobot_factory.make_dataset
+        functools.update_wrapper(_make_dataset_with_hooks, _make_dataset_original)
+        lerobot_factory.make_dataset = _make_dataset_with_hooks
 
 
 def _make_dataset_with_hooks(cfg: Any) -> Any:

@@ -122,8 +122,7 @@ def test_lerobot_train_gets_the_egoavflow_training_dataset(policy_root):
 
 
 def test_dataset_hooks_run_in_order_and_are_not_stacked(policy_root, monkeypatch):
-    monkeypatch.setattr(lerobot_compat, "_dataset_hooks", {})
-    monkeypatch.setattr(lerobot_factory, "make_dataset", lerobot_factory.make_dataset)  # restored after
+    monkeypatch.setattr(lerobot_compat, "_dataset_hooks", {})  # the policy's hook is back after the test
     seen = []
 
     def first(cfg, dataset):
@@ -134,8 +133,9 @@ def test_dataset_hooks_run_in_order_and_are_not_stacked(policy_root, monkeypatch
         seen.append("second")
         return ("wrapped", dataset)
 
-    lerobot_compat.add_training_dataset_hook(first)
     wrapper = lerobot_factory.make_dataset
+    assert wrapper.__wrapped__ is lerobot_compat._make_dataset_original  # LeRobot's, wrapped once
+    lerobot_compat.add_training_dataset_hook(first)
     lerobot_compat.add_training_dataset_hook(second)
     lerobot_compat.add_training_dataset_hook(first)  # the same hook again (as from a reloaded module)
     assert lerobot_factory.make_dataset is wrapper
