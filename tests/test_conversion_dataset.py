@@ -27,6 +27,7 @@ from lerobot_egoavflow.sim.synthetic_recording import SyntheticConfig, write_syn
 
 N_EPISODES, N_FRAMES = 3, 45
 REPO_ID = "test/egoavflow_synthetic"
+pytestmark = pytest.mark.slow  # every test here reads one conversion with video (its fixture: ~25 s)
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +141,6 @@ def test_dataset_loads_with_the_documented_shapes(dataset_root, raw, columns):
     assert all(e["board_detection_rate"] > 0.8 and not e["warnings"] for e in report["episodes"])
 
 
-@pytest.mark.slow
 def test_lerobot_dataset_viz_runs_on_the_output(dataset_root, tmp_path):
     exe = Path(sys.executable).parent / "lerobot-dataset-viz"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
