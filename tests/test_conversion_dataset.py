@@ -27,6 +27,7 @@ from lerobot_egoavflow.sim.synthetic_recording import SyntheticConfig, write_syn
 
 N_EPISODES, N_FRAMES = 3, 45
 REPO_ID = "test/egoavflow_synthetic"
+pytestmark = pytest.mark.slow  # every test here reads one conversion with video (its fixture: ~25 s)
 
 
 @pytest.fixture(scope="module")
