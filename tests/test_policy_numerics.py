@@ -1,0 +1,125 @@
+"""What the training step computes: the reference loss, gradients and actions of saved checkpoints' layout,
+and bf16 autocast against fp32 on the same batch."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig, EgoAVFlowPolicy
+
+from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
+
+REFERENCE = json.loads((Path(__file__).parent / "data" / "egoavflow_reference_step.json").read_text())
+N_POINTS = 6
+GRAD_KEYS = [k.removeprefix("grad:") for k in REFERENCE["expected"] if k.startswith("grad:")]
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+
+
+def tiny_policy() -> EgoAVFlowPolicy:
+    cfg = EgoAVFlowConfig(
+        preset="small", hidden_dim=32, num_heads=2, device="cpu", use_ema=False, view_sampling="prior"
+    )
+    cfg.input_features = {
+        STATE: PolicyFeature(FeatureType.STATE, (10,)),
+        FLOW: PolicyFeature(FeatureType.STATE, (N_POINTS, 4)),
+        CAMERA_POSE: PolicyFeature(FeatureType.STATE, (9,)),
+    }
+    cfg.output_features = {ACTION: PolicyFeature(FeatureType.ACTION, (19,))}
+    return EgoAVFlowPolicy(cfg)
+
+
+def reference_state_dict() -> dict[str, torch.Tensor]:
+    """Weights in the saved checkpoints' layout: every tensor drawn in sorted key order (non-zero output
+    layers, so every parameter gets a gradient)."""
+    g = torch.Generator().manual_seed(7)
+    shapes = REFERENCE["state_dict_shapes"]
+    return {key: 0.1 * torch.randn(shapes[key], generator=g) for key in sorted(shapes)}
+
+
+def reference_batch(policy: EgoAVFlowPolicy, batch_size: int = 5) -> dict[str, torch.Tensor]:
+    cfg = policy.config
+    s = cfg.n_obs_steps + cfg.horizon
+    g = torch.Generator().manual_seed(3)
+    flow = torch.randn(batch_size, s, N_POINTS, 4, generator=g)
+    flow[..., 3] = (flow[..., 3] > 0).float()
+    return {
+        STATE: torch.randn(batch_size, s, 10, generator=g),
+        FLOW: flow,
+        CAMERA_POSE: torch.randn(batch_size, s, 9, generator=g),
+        ACTION: torch.randn(batch_size, cfg.horizon, 19, generator=g),
+    }
+
+
+@pytest.fixture
+def reference_policy() -> EgoAVFlowPolicy:
+    policy = tiny_policy()
+    missing, unexpected = policy.load_state_dict(reference_state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("stats.") for k in missing), (missing, unexpected)
+    return policy
+
+
+def test_the_saved_layout_loads_into_every_parameter(reference_policy):
+    """Every parameter of the policy is filled by a checkpoint of the saved layout (none left at init)."""
+    state = reference_state_dict()
+    loaded = reference_policy.state_dict()
+    keys = [k for k in loaded if k.startswith("models.")]
+    assert sorted(keys) == sorted(state), "the state-dict layout of saved checkpoints changed"
+    for key in keys:
+        assert torch.equal(loaded[key], state[key]), key
+
+
+def test_training_loss_and_gradients_match_the_reference(reference_policy):
+    """fp32 loss of the fixed batch, seeds and weights within 1e-5 of the reference, gradients within 1e-4
+    relative (the same noise and timesteps are drawn in the same order)."""
+    expected = REFERENCE["expected"]
+    reference_policy.train()
+    torch.manual_seed(11)
+    loss, info = reference_policy.forward(reference_batch(reference_policy))
+    loss.backward()
+    assert loss.item() == pytest.approx(expected["loss"], abs=1e-5)
+    for key in ("loss_robot", "loss_flow", "loss_view"):
+        assert info[key] == pytest.approx(expected[key], abs=1e-5), key
+    params = dict(reference_policy.named_parameters())
+    for key in GRAD_KEYS:
+        assert params[key].grad.norm().item() == pytest.approx(expected[f"grad:{key}"], rel=1e-4), key
+
+
+def test_sampled_actions_match_the_reference(reference_policy):
+    """DDIM chunks of pi_r, f, pi_v from a checkpoint of the saved layout equal the reference ones."""
+    expected = REFERENCE["expected"]
+    batch = reference_batch(reference_policy)
+    reference_policy.eval()
+    with torch.no_grad():
+        actions = reference_policy.predict_action_chunk(
+            {k: batch[k] for k in (STATE, FLOW, CAMERA_POSE)}, torch.Generator().manual_seed(0)
+        )
+    torch.testing.assert_close(actions[0, 0], torch.tensor(expected["actions_0_0"]), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(actions[4, 23], torch.tensor(expected["actions_4_23"]), rtol=1e-4, atol=1e-4)
+    assert actions.abs().sum().item() == pytest.approx(expected["actions_abs_sum"], rel=1e-4)
+
+
+def test_bf16_autocast_follows_fp32_on_a_fixed_batch(reference_policy):
+    """``--policy.use_amp=true`` (accelerate's bf16 autocast): each model's loss within 3 % of fp32 and the
+    gradients pointing the same way (cosine > 0.99); bf16 keeps 8 mantissa bits, ~0.4 % per rounding."""
+    batch = reference_batch(reference_policy, batch_size=16)
+    reference_policy.train()
+    results = []
+    for autocast in (False, True):
+        reference_policy.zero_grad()
+        torch.manual_seed(11)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            loss, info = reference_policy.forward(batch)
+        assert loss.dtype == torch.float32
+        loss.backward()
+        grads = torch.cat([p.grad.flatten() for p in reference_policy.parameters() if p.grad is not None])
+        results.append((info, grads))
+    (info32, grad32), (info16, grad16) = results
+    for key in ("loss_robot", "loss_flow", "loss_view"):
+        assert info16[key] == pytest.approx(info32[key], rel=0.03), (key, info16[key], info32[key])
+    assert torch.nn.functional.cosine_similarity(grad16, grad32, dim=0) > 0.99
+    assert not torch.equal(grad16, grad32)  # autocast did run in bf16
