@@ -111,10 +111,18 @@ class DiffusionTransformer(nn.Module):
         num_heads: int,
         mlp_ratio: float = 4.0,
         dropout: float = 0.0,
+        num_timesteps: int | None = None,
     ):
         super().__init__()
         self.condition_shapes = dict(condition_shapes)
         self.time_proj = Timesteps(hidden_dim, flip_sin_to_cos=True, downscale_freq_shift=0)
+        # The sinusoidal embedding of every integer timestep, computed once (the same values time_proj
+        # gives); not saved, rebuilt from the config.
+        self.register_buffer(
+            "time_table",
+            self.time_proj(torch.arange(num_timesteps)) if num_timesteps else torch.empty(0, hidden_dim),
+            persistent=False,
+        )
         self.time_embed = TimestepEmbedding(hidden_dim, hidden_dim)
         self.sample_in = _adaptor(sample_dim, hidden_dim)
         self.sample_pos = nn.Parameter(torch.zeros(1, horizon + 1, hidden_dim))
@@ -152,6 +160,12 @@ class DiffusionTransformer(nn.Module):
         groups = self.condition_tokens(conditions)
         return [block.cross_attn.context_kv(groups[i % len(groups)]) for i, block in enumerate(self.blocks)]
 
+    def timestep_features(self, timestep: Tensor) -> Tensor:
+        """Sinusoidal features ``(B, hidden)`` of ``timestep (B,)``: looked up for integer timesteps."""
+        if not timestep.is_floating_point() and len(self.time_table):
+            return self.time_table[timestep]
+        return self.time_proj(timestep)
+
     def forward(
         self,
         sample: Tensor,
@@ -162,7 +176,7 @@ class DiffusionTransformer(nn.Module):
         """Noise prediction from the conditions, or from their :meth:`encode_conditions` (``B_c`` rows,
         each shared by ``B / B_c`` consecutive samples, e.g. SVDD's candidates)."""
         groups = self.condition_tokens(conditions) if condition_kv is None else None
-        t_token = self.time_embed(self.time_proj(timestep).to(sample.dtype)).unsqueeze(1)
+        t_token = self.time_embed(self.timestep_features(timestep).to(sample.dtype)).unsqueeze(1)
         x = torch.cat([t_token, self.sample_in(sample)], dim=1) + self.sample_pos
         for i, block in enumerate(self.blocks):
             group = None if groups is None else groups[i % len(groups)]
@@ -197,6 +211,7 @@ class ConditionalDiffusion(nn.Module):
             config.num_heads,
             config.mlp_ratio,
             config.dropout,
+            config.num_train_timesteps,
         )
         scheduler_kwargs = {
             "num_train_timesteps": config.num_train_timesteps,
@@ -209,18 +224,30 @@ class ConditionalDiffusion(nn.Module):
         }
         self.train_scheduler = DDPMScheduler(**scheduler_kwargs)
         self.sample_scheduler = DDIMScheduler(**scheduler_kwargs)
+        # DDPMScheduler.add_noise's coefficients sqrt(alpha_bar_t), sqrt(1 - alpha_bar_t) for every t, as
+        # buffers (on the model's device, not saved): add_noise recomputes and moves them at every call.
+        alphas_cumprod = self.train_scheduler.alphas_cumprod
+        self.register_buffer("sqrt_alpha_bar", alphas_cumprod**0.5, persistent=False)
+        self.register_buffer("sqrt_one_minus_alpha_bar", (1 - alphas_cumprod) ** 0.5, persistent=False)
 
     def loss(self, x0: Tensor, conditions: dict[str, Tensor], valid: Tensor | None = None) -> Tensor:
         """DDPM loss per sample ``(B,)``: MSE of the prediction at a random timestep, over ``valid`` steps."""
         noise = torch.randn_like(x0)
         t = torch.randint(0, self.config.num_train_timesteps, (x0.shape[0],), device=x0.device)
-        noisy = self.train_scheduler.add_noise(x0, noise, t)
+        noisy = self.add_noise(x0, noise, t)
         target = noise if self.prediction_type == "epsilon" else x0
         err = F.mse_loss(self.net(noisy, t, conditions), target, reduction="none").mean(dim=-1)  # (B, T)
         if valid is None:
             return err.mean(dim=-1)
         valid = valid.to(err.dtype)
         return (err * valid).sum(dim=-1) / valid.sum(dim=-1).clamp_min(1.0)
+
+    def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
+        """``x_t`` of DDPM's forward process, as ``DDPMScheduler.add_noise`` computes it."""
+        shape = (-1,) + (1,) * (x0.ndim - 1)
+        a = self.sqrt_alpha_bar.to(x0.dtype)[t].view(shape)
+        b = self.sqrt_one_minus_alpha_bar.to(x0.dtype)[t].view(shape)
+        return a * x0 + b * noise
 
     def denoiser(self, conditions: dict[str, Tensor], repeats: int = 1) -> Denoiser:
         """``denoiser(x_nTD, t_n)`` for ``n = B * repeats`` sequences (sequence ``b * repeats + m`` is

@@ -114,8 +114,7 @@ def _ema_decay_fn(power: float, max_decay: float) -> Callable[[list[Tensor], lis
 
     def update(ema_params: list[Tensor], params: list[Tensor], num_averaged: Tensor) -> None:
         decay = min(max_decay, 1.0 - (1.0 + float(num_averaged)) ** -power)
-        for ema_p, p in zip(ema_params, params, strict=True):
-            ema_p.lerp_(p, 1.0 - decay)
+        torch._foreach_lerp_(ema_params, params, 1.0 - decay)  # one multi-tensor op, not one per parameter
 
     return update
 
@@ -223,11 +222,9 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             camera - camera_offset[:, None], ViewPolicy.conditions(flow, view, gripper), valid_action
         )
         loss = loss_robot + loss_flow + loss_view
-        info = {
-            "loss_robot": loss_robot.mean().item(),
-            "loss_flow": loss_flow.mean().item(),
-            "loss_view": loss_view.mean().item(),
-        }
+        # One device-to-host copy for the three logged figures (each .item() waits for the device).
+        means = torch.stack([loss_robot.mean(), loss_flow.mean(), loss_view.mean()]).detach().tolist()
+        info = dict(zip(("loss_robot", "loss_flow", "loss_view"), means, strict=True))
         return (loss if reduction == "none" else loss.mean()), info
 
     @torch.no_grad()
