@@ -4,26 +4,33 @@ Figures, all measured in this run on the same synthetic data (``tests/policy_dat
 
 1. training steps/s of the ``small`` and ``default`` presets next to LeRobot's built-in ``diffusion``
    policy (state + flow as its environment state, no images) with U-Net widths picked to match the
-   parameter count; prints the ratio EgoAVFlow / diffusion;
+   parameter count, each with its FLOPs per sample (``FlopCounterMode``, forward + backward), its
+   achieved FLOP/s, and the fp32 GEMM rate of its own matrix-product shapes run alone (the arithmetic
+   ceiling); ratios EgoAVFlow / diffusion; on CUDA also with bf16 autocast (``--policy.use_amp``);
+   ``--profile``: a step's time per sub-model and per op class (torch.profiler);
 2. data-loader samples/s for the EgoAVFlow training dataset without video, with a 640 x 480 video
    (as ``lerobot-train`` builds it: no frame decoded), and LeRobot's plain dataset on the video
    (27 frames decoded per sample); target: the video costs under 10 %;
 3. ``select_action`` latency with ``prior`` view sampling: one replan and the mean over H steps.
 
-Usage: ``python benchmarks/bench_policy.py [--threads 2] [--device cpu|cuda]``.
+Usage: ``python benchmarks/bench_policy.py [--threads 2] [--device cpu|cuda] [--only training] [--profile]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
@@ -53,28 +60,104 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def steps_per_second(policy, batch, steps: int, device: str, rounds: int = 3) -> float:
-    """Training steps/s, best of ``rounds`` rounds of ``steps`` steps (the CPU is shared)."""
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
-    policy.train()
+class GemmRecorder(TorchDispatchMode):
+    """Records every matrix product and convolution a step runs (op, argument shapes, other arguments)."""
 
-    def step():
-        loss, _ = policy.forward(batch)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        if hasattr(policy, "update"):
-            policy.update()
+    OPS: ClassVar[set] = {
+        torch.ops.aten.mm.default,
+        torch.ops.aten.addmm.default,
+        torch.ops.aten.bmm.default,
+        torch.ops.aten.convolution.default,
+        torch.ops.aten.convolution_backward.default,
+    }
 
-    step()  # warm-up
+    def __init__(self):
+        super().__init__()
+        self.calls: list[tuple] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func in self.OPS:
+            spec = tuple(("tensor", tuple(a.shape)) if isinstance(a, torch.Tensor) else a for a in args)
+            self.calls.append((func, spec))
+        return func(*args, **(kwargs or {}))
+
+
+def gemm_rate(calls: list[tuple], device: str, rounds: int = 3) -> float:
+    """fp32 FLOP/s of the step's own matrix products and convolutions replayed back to back on random
+    operands (best of ``rounds``): what the machine's GEMM reaches on these shapes, the ceiling of the
+    step's arithmetic. FLOPs counted by FlopCounterMode on the replay."""
+
+    tensors: dict[tuple, torch.Tensor] = {}  # one random operand per shape, shared by the calls
+
+    def operand(a):
+        if isinstance(a, tuple) and a[:1] == ("tensor",):
+            return tensors.setdefault(a[1], torch.randn(a[1], device=device))
+        return a
+
+    replay = [(func, [operand(a) for a in spec]) for func, spec in calls]
+    with FlopCounterMode(display=False) as counter:
+        for func, args in replay:
+            func(*args)
     best = 0.0
     for _ in range(rounds):
         sync(device)
         t0 = time.perf_counter()
-        for _ in range(steps):
-            step()
+        for func, args in replay:
+            func(*args)
         sync(device)
-        best = max(best, steps / (time.perf_counter() - t0))
+        best = max(best, counter.get_total_flops() / (time.perf_counter() - t0))
+    return best
+
+
+class Trainer:
+    """One training step as ``lerobot-train`` runs it: forward (under autocast when ``amp``), backward,
+    gradient clipping, LeRobot's AdamW preset, the policy's ``update()`` hook."""
+
+    def __init__(self, policy, batch, device: str, amp: bool = False):
+        self.policy, self.batch, self.device, self.amp = policy, batch, device, amp
+        preset = policy.config.get_optimizer_preset()
+        self.optimizer = preset.build(policy.get_optim_params())
+        self.clip = preset.grad_clip_norm
+        policy.train()
+
+    def forward_backward(self) -> None:
+        with torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=self.amp):
+            loss, _ = self.policy.forward(self.batch)
+        loss.backward()
+
+    def step(self) -> None:
+        self.forward_backward()
+        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.clip)
+        self.optimizer.step()
+        self.optimizer.zero_grad()
+        if hasattr(self.policy, "update"):
+            self.policy.update()
+
+    def flops_and_gemms(self) -> tuple[int, list[tuple]]:
+        """FLOPs of one forward + backward (FlopCounterMode) and its matrix products and convolutions."""
+        with FlopCounterMode(display=False) as counter:
+            self.forward_backward()
+        recorder = GemmRecorder()
+        with recorder:
+            self.forward_backward()
+        self.optimizer.zero_grad()
+        return counter.get_total_flops(), recorder.calls
+
+
+def interleaved_rates(trainers: dict[str, Trainer], steps: dict[str, int], device: str, rounds: int = 3):
+    """Steps/s of each trainer, best of ``rounds`` rounds interleaved across trainers, so a change of the
+    shared machine's load hits all of them alike."""
+    for trainer in trainers.values():
+        trainer.step()  # warm-up
+    best = dict.fromkeys(trainers, 0.0)
+    for _ in range(rounds):
+        for name, trainer in trainers.items():
+            sync(device)
+            t0 = time.perf_counter()
+            for _ in range(steps[name]):
+                trainer.step()
+            sync(device)
+            best[name] = max(best[name], steps[name] / (time.perf_counter() - t0))
     return best
 
 
@@ -104,29 +187,176 @@ def diffusion_like(cfg: EgoAVFlowConfig, target_params: int, device: str) -> Dif
     return best[1].to(device)
 
 
-def bench_training(bank, dataset_meta, device: str) -> None:
-    print("\n== training steps/s (same batches; diffusion: state + flow as environment state)")
-    for preset, batch_size, steps in (("small", 32, 5), ("default", 8, 1)):
-        cfg = EgoAVFlowConfig(preset=preset, device=device, view_sampling="prior")
-        policy = make_policy(cfg, ds_meta=dataset_meta)
-        idx = torch.randint(0, len(bank[STATE]), (batch_size,), generator=torch.Generator().manual_seed(0))
-        batch = {k: bank[k][idx].to(device) for k in KEYS}
-        ours = steps_per_second(policy, batch, steps, device)
-        baseline = diffusion_like(cfg, n_params(policy), device)
-        h = cfg.n_obs_steps
-        dbatch = {
-            STATE: batch[STATE][:, :h],
-            ENV_STATE: batch[FLOW][:, :h].flatten(2),
-            ACTION: batch[ACTION],
-            "action_is_pad": torch.zeros(batch[ACTION].shape[:2], dtype=torch.bool, device=device),
-        }
-        theirs = steps_per_second(baseline, dbatch, steps, device)
-        print(
-            f"{preset:>8} (batch {batch_size}): egoavflow {n_params(policy) / 1e6:6.2f} M params "
-            f"{ours:7.2f} steps/s | diffusion {n_params(baseline) / 1e6:6.2f} M params {theirs:7.2f} steps/s"
-            f" | ratio {ours / theirs:.2f}"
+def training_pair(bank, dataset_meta, preset: str, batch_size: int, device: str, amp: bool):
+    """EgoAVFlow at ``preset`` and the parameter-matched diffusion policy, on the same samples."""
+    cfg = EgoAVFlowConfig(preset=preset, device=device, view_sampling="prior")
+    policy = make_policy(cfg, ds_meta=dataset_meta)
+    idx = torch.randint(0, len(bank[STATE]), (batch_size,), generator=torch.Generator().manual_seed(0))
+    batch = {k: bank[k][idx].to(device) for k in KEYS}
+    baseline = diffusion_like(cfg, n_params(policy), device)
+    h = cfg.n_obs_steps
+    dbatch = {
+        STATE: batch[STATE][:, :h],
+        ENV_STATE: batch[FLOW][:, :h].flatten(2),
+        ACTION: batch[ACTION],
+        "action_is_pad": torch.zeros(batch[ACTION].shape[:2], dtype=torch.bool, device=device),
+    }
+    return Trainer(policy, batch, device, amp), Trainer(baseline, dbatch, device, amp)
+
+
+def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False) -> None:
+    precision = "bf16 autocast" if amp else "fp32"
+    print(
+        f"\n== training steps/s, {precision} (same batches; diffusion: state + flow as environment state;"
+        f" load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)"
+    )
+    print(
+        "FLOPs counted by FlopCounterMode (forward + backward); GEMM rate: the step's own matrix products "
+        "and convolutions replayed alone, fp32, same run"
+    )
+    for preset, batch_size, steps in presets:
+        ours, theirs = training_pair(bank, dataset_meta, preset, batch_size, device, amp)
+        figures = {}
+        for name, trainer in (("egoavflow", ours), ("diffusion", theirs)):
+            flops, shapes = trainer.flops_and_gemms()
+            figures[name] = {
+                "flops": flops,
+                "gemm": gemm_rate(shapes, device),
+                "params": n_params(trainer.policy),
+            }
+        rates = interleaved_rates(
+            {"egoavflow": ours, "diffusion": theirs}, {"egoavflow": steps, "diffusion": steps}, device
         )
-        del policy, baseline
+        for name in ("egoavflow", "diffusion"):
+            f = figures[name]
+            achieved = f["flops"] * rates[name]
+            f["achieved"] = achieved
+            print(
+                f"{preset:>8} (batch {batch_size}) {name:>9}: {f['params'] / 1e6:7.2f} M params "
+                f"{rates[name]:7.2f} steps/s | {f['flops'] / batch_size / 1e9:7.3f} GFLOP/sample | "
+                f"achieved {achieved / 1e9:6.1f} GFLOP/s = {achieved / f['gemm']:4.0%} of its GEMM rate "
+                f"({f['gemm'] / 1e9:6.1f} GFLOP/s)"
+            )
+        e, d = figures["egoavflow"], figures["diffusion"]
+        speed = rates["egoavflow"] / rates["diffusion"]
+        print(
+            f"{preset:>8} ratios egoavflow / diffusion: steps/s {speed:.2f}, "
+            f"FLOPs/sample {e['flops'] / d['flops']:.2f}, achieved FLOP/s {e['achieved'] / d['achieved']:.2f}"
+        )
+        del ours, theirs
+
+
+def profiled_step(trainer: Trainer) -> None:
+    """One training step with its phases labelled for the profiler."""
+    from torch.profiler import record_function
+
+    with record_function("forward+backward"):
+        trainer.forward_backward()
+    with record_function("optimizer"):
+        torch.nn.utils.clip_grad_norm_(trainer.policy.parameters(), trainer.clip)
+        trainer.optimizer.step()
+        trainer.optimizer.zero_grad()
+    with record_function("ema"):
+        trainer.policy.update()
+
+
+def profile_training(bank, dataset_meta, device: str, presets) -> None:
+    """Where a step's time goes: per sub-model (forward + backward of its loss) and per op class."""
+    from torch.profiler import ProfilerActivity, profile, record_function
+
+    print("\n== profile of one training step (torch.profiler, self time per op class)")
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.startswith("cuda") else [])
+    for preset, batch_size, _ in presets:
+        trainer, _ = training_pair(bank, dataset_meta, preset, batch_size, device, amp=False)
+        policy = trainer.policy
+        original = {name: model.loss for name, model in policy.models.items()}
+
+        def labelled(name, loss):
+            def run(*args, **kwargs):
+                with record_function(f"model:{name}"):
+                    return loss(*args, **kwargs)
+
+            return run
+
+        for name, model in policy.models.items():
+            model.loss = labelled(name, original[name])
+        trainer.step()
+
+        with profile(activities=activities) as prof:
+            profiled_step(trainer)
+        for name, model in policy.models.items():
+            model.loss = original[name]
+        events = prof.key_averages()
+        total = sum(e.self_cpu_time_total for e in events)
+        regions = {
+            e.key: e.cpu_time_total for e in events if e.key.startswith(("model:", "forward", "optim", "ema"))
+        }
+        print(
+            f"{preset} (batch {batch_size}): step {total / 1e3:.1f} ms CPU; "
+            + ", ".join(f"{k} {v / 1e3:.1f} ms" for k, v in regions.items())
+            + " (model:* is the forward only; backward runs on autograd's thread)"
+        )
+        classes: dict[str, float] = {}
+        counts: dict[str, int] = {}
+        for e in events:
+            if e.key.startswith(("model:", "forward", "optim", "ema", "autograd::", "Optimizer")):
+                continue
+            cls = op_class(e.key)
+            classes[cls] = classes.get(cls, 0.0) + e.self_cpu_time_total
+            counts[cls] = counts.get(cls, 0) + e.count
+        for cls, t in sorted(classes.items(), key=lambda kv: -kv[1]):
+            print(f"    {cls:<34} {100 * t / total:5.1f} %  {counts[cls]:6d} calls")
+        del trainer
+
+
+OP_CLASSES = (
+    (
+        "matrix products (mm, addmm, bmm)",
+        ("aten::mm", "aten::addmm", "aten::bmm", "aten::linear", "aten::matmul"),
+    ),
+    ("attention (SDPA kernels)", ("scaled_dot_product", "flash_attention", "efficient_attention")),
+    ("normalisation (RMSNorm)", ("rms_norm", "rsqrt", "aten::pow", "aten::mean")),
+    ("activation (GELU)", ("gelu",)),
+    (
+        "optimizer / EMA arithmetic",
+        ("_foreach", "addcdiv", "addcmul", "lerp", "aten::sqrt", "aten::norm", "linalg"),
+    ),
+    (
+        "copies, casts, views, allocation",
+        (
+            "copy",
+            "_to_copy",
+            "aten::to",
+            "view",
+            "transpose",
+            "reshape",
+            "empty",
+            "as_strided",
+            "aten::t",
+            "contiguous",
+            "clone",
+            "unbind",
+            "select",
+            "slice",
+            "expand",
+            "permute",
+            "cat",
+            "stack",
+            "unsqueeze",
+            "squeeze",
+            "flatten",
+            "detach",
+            "index",
+        ),
+    ),
+)
+
+
+def op_class(name: str) -> str:
+    for cls, needles in OP_CLASSES:
+        if any(n in name for n in needles):
+            return cls
+    return "other elementwise (add, mul, ...)"
 
 
 def loader_rate(dataset, n_samples: int) -> float:
@@ -198,17 +428,26 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--loader-samples", type=int, default=96, help="samples read per loader figure")
+    parser.add_argument(
+        "--only", choices=("all", "training", "loading", "inference"), default="all", help="figures to run"
+    )
+    parser.add_argument("--profile", action="store_true", help="also profile one training step per preset")
+    parser.add_argument("--presets", default="small,default", help="comma-separated presets to train")
+    parser.add_argument("--small-steps", type=int, default=5, help="timed steps per round, small preset")
+    parser.add_argument("--default-steps", type=int, default=1, help="timed steps per round, default preset")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     logging.disable(logging.WARNING)
     tmp = Path(tempfile.mkdtemp(prefix="bench_policy_"))
+    presets = tuple(
+        p
+        for p in (("small", 32, args.small_steps), ("default", 8, args.default_steps))
+        if p[0] in args.presets.split(",")
+    )
     try:
         print(f"device {args.device}, {args.threads} CPU threads; writing the synthetic datasets ...")
         root_plain, root_video = tmp / "plain", tmp / "video"
         make_policy_dataset(root_plain, n_episodes=4, n_frames=48, repo_id=REPO_ID)
-        make_policy_dataset(
-            root_video, n_episodes=4, n_frames=48, video=True, image_hw=(480, 640), repo_id=REPO_ID
-        )
         cfg = EgoAVFlowConfig(preset="small", device="cpu")
         meta = LeRobotDataset(REPO_ID, root=root_plain).meta
         dataset = LeRobotDataset(
@@ -220,9 +459,19 @@ def main() -> None:
         bank = preprocessor({k: samples[k] for k in KEYS})
         bank = {k: bank[k].cpu() for k in KEYS}
         del policy
-        bench_loading(root_plain, root_video, args.loader_samples)
-        bench_inference(bank, dataset.meta, args.device)
-        bench_training(bank, dataset.meta, args.device)
+        if args.only in ("all", "loading"):
+            make_policy_dataset(
+                root_video, n_episodes=4, n_frames=48, video=True, image_hw=(480, 640), repo_id=REPO_ID
+            )
+            bench_loading(root_plain, root_video, args.loader_samples)
+        if args.only in ("all", "inference"):
+            bench_inference(bank, dataset.meta, args.device)
+        if args.only in ("all", "training"):
+            bench_training(bank, dataset.meta, args.device, presets)
+            if args.device.startswith("cuda"):
+                bench_training(bank, dataset.meta, args.device, presets, amp=True)
+            if args.profile:
+                profile_training(bank, dataset.meta, args.device, presets)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

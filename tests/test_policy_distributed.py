@@ -1,0 +1,122 @@
+"""Multi-process training through LeRobot's own path: ``accelerate launch --multi_gpu --num_processes 2
+lerobot-train --policy.type=egoavflow --policy.device=cpu`` against one process at twice the batch, and a
+two-process checkpoint resumed by one process.
+
+accelerate's ``--cpu`` flag selects its single-process launcher (several CPU processes need MPI); the
+``--multi_gpu`` launcher starts the processes with torchrun and ``lerobot-train`` builds its Accelerator
+with ``cpu=True`` from ``--policy.device=cpu``, which is DDP over gloo (``DistributedType.MULTI_CPU``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from policy_dataset import make_policy_dataset
+
+BIN = Path(sys.executable).parent
+STEPS = 8
+
+pytestmark = pytest.mark.slow
+
+
+def _run(command: list[str], cwd: Path) -> str:
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_DATASETS_OFFLINE": "1",
+        "WANDB_MODE": "disabled",
+        "OMP_NUM_THREADS": "1",
+    }
+    out = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=600, check=False)
+    log = out.stdout + out.stderr
+    assert out.returncode == 0, log[-6000:]
+    return log
+
+
+def _train_args(root: Path, out: Path, batch_size: int) -> list[str]:
+    return [
+        "--policy.type=egoavflow",
+        "--policy.preset=small",
+        "--policy.hidden_dim=32",
+        "--policy.num_heads=2",
+        "--policy.view_sampling=prior",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.scheduler_warmup_steps=0",
+        "--dataset.repo_id=egoavflow/policy-test",
+        f"--dataset.root={root}",
+        f"--output_dir={out}",
+        f"--steps={STEPS}",
+        f"--save_freq={STEPS}",
+        f"--batch_size={batch_size}",
+        "--num_workers=0",
+        "--env_eval_freq=0",
+        "--log_freq=1",
+        "--seed=3",
+        "--wandb.enable=false",
+    ]
+
+
+def _losses(log: str) -> dict[int, float]:
+    """The logged training loss per step (``step:3 smpl:... loss:0.123 ...``)."""
+    return {int(s): float(v) for s, v in re.findall(r"step:(\d+) smpl:\S+ .*? loss:([\d.]+)", log)}
+
+
+def test_two_processes_follow_one_process_at_twice_the_batch_and_resume_in_one(tmp_path):
+    root = tmp_path / "dataset"
+    make_policy_dataset(root, n_episodes=2, n_frames=30)
+    two = tmp_path / "two"
+    log_two = _run(
+        [
+            str(BIN / "accelerate"),
+            "launch",
+            "--multi_gpu",
+            "--num_processes=2",
+            "--num_machines=1",
+            "--mixed_precision=no",
+            "--dynamo_backend=no",
+            str(BIN / "lerobot-train"),
+            *_train_args(root, two, batch_size=4),
+        ],
+        tmp_path,
+    )
+    assert "Effective batch size: 4 x 2 = 8" in log_two
+    log_one = _run([str(BIN / "lerobot-train"), *_train_args(root, tmp_path / "one", batch_size=8)], tmp_path)
+    assert "Effective batch size: 8 x 1 = 8" in log_one
+
+    curve_two, curve_one = _losses(log_two), _losses(log_one)
+    assert sorted(curve_two) == sorted(curve_one) == list(range(1, STEPS + 1)), (curve_two, curve_one)
+    two_l = np.array([curve_two[s] for s in range(1, STEPS + 1)])
+    one_l = np.array([curve_one[s] for s in range(1, STEPS + 1)])
+    print("loss per step, 2 processes x batch 4:", two_l.round(3).tolist())
+    print("loss per step, 1 process  x batch 8:", one_l.round(3).tolist())
+    # The same samples at every step (LeRobot's EpisodeAwareSampler, sharded by accelerate) and the same
+    # weights at step 1: the first losses agree up to the diffusion noise and timesteps, which each process
+    # draws for its own half; the curves stay together and both fall.
+    assert abs(two_l[0] - one_l[0]) < 0.25 * one_l[0]
+    assert abs(two_l.mean() - one_l.mean()) < 0.15 * one_l.mean()
+    assert two_l[-3:].mean() < two_l[:3].mean() and one_l[-3:].mean() < one_l[:3].mean()
+
+    checkpoint = two / "checkpoints" / f"{STEPS:06d}"
+    assert json.loads((checkpoint / "pretrained_model" / "config.json").read_text())["type"] == "egoavflow"
+    log_resume = _run(
+        [
+            str(BIN / "lerobot-train"),
+            f"--config_path={checkpoint / 'pretrained_model' / 'train_config.json'}",
+            "--resume=true",
+            f"--steps={STEPS + 2}",
+        ],
+        tmp_path,
+    )
+    assert f"step:{STEPS + 1} " in log_resume and "step:1 " not in log_resume
+    resumed = _losses(log_resume)
+    assert resumed[STEPS + 1] < 1.5 * two_l[-3:].mean()  # continues from the trained weights
+    final = two / "checkpoints" / f"{STEPS + 2:06d}" / "training_state" / "training_step.json"
+    assert json.loads(final.read_text())["step"] == STEPS + 2
