@@ -25,6 +25,7 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import ClassVar
 
@@ -82,11 +83,10 @@ class GemmRecorder(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def gemm_rate(calls: list[tuple], device: str, rounds: int = 3) -> float:
-    """fp32 FLOP/s of the step's own matrix products and convolutions replayed back to back on random
-    operands (best of ``rounds``): what the machine's GEMM reaches on these shapes, the ceiling of the
-    step's arithmetic. FLOPs counted by FlopCounterMode on the replay."""
-
+def gemm_replay(calls: list[tuple], device: str) -> tuple[int, Callable[[], None]]:
+    """The step's own matrix products and convolutions, replayed back to back on random operands: what
+    the machine's GEMM reaches on these shapes, the ceiling of the step's arithmetic. Returns the
+    replay's FLOPs (FlopCounterMode) and the replay."""
     tensors: dict[tuple, torch.Tensor] = {}  # one random operand per shape, shared by the calls
 
     def operand(a):
@@ -95,18 +95,14 @@ def gemm_rate(calls: list[tuple], device: str, rounds: int = 3) -> float:
         return a
 
     replay = [(func, [operand(a) for a in spec]) for func, spec in calls]
+
+    def run() -> None:
+        for func, args in replay:
+            func(*args)
+
     with FlopCounterMode(display=False) as counter:
-        for func, args in replay:
-            func(*args)
-    best = 0.0
-    for _ in range(rounds):
-        sync(device)
-        t0 = time.perf_counter()
-        for func, args in replay:
-            func(*args)
-        sync(device)
-        best = max(best, counter.get_total_flops() / (time.perf_counter() - t0))
-    return best
+        run()
+    return counter.get_total_flops(), run
 
 
 class Trainer:
@@ -144,20 +140,22 @@ class Trainer:
         return counter.get_total_flops(), recorder.calls
 
 
-def interleaved_rates(trainers: dict[str, Trainer], steps: dict[str, int], device: str, rounds: int = 3):
-    """Steps/s of each trainer, best of ``rounds`` rounds interleaved across trainers, so a change of the
-    shared machine's load hits all of them alike."""
-    for trainer in trainers.values():
-        trainer.step()  # warm-up
-    best = dict.fromkeys(trainers, 0.0)
+def interleaved_rates(
+    runs: dict[str, Callable[[], None]], repeats: dict[str, int], device: str, rounds: int = 3
+):
+    """Calls/s of each run, best of ``rounds`` rounds interleaved across runs, so a change of the shared
+    machine's load hits all of them alike."""
+    for run in runs.values():
+        run()  # warm-up
+    best = dict.fromkeys(runs, 0.0)
     for _ in range(rounds):
-        for name, trainer in trainers.items():
+        for name, run in runs.items():
             sync(device)
             t0 = time.perf_counter()
-            for _ in range(steps[name]):
-                trainer.step()
+            for _ in range(repeats[name]):
+                run()
             sync(device)
-            best[name] = max(best[name], steps[name] / (time.perf_counter() - t0))
+            best[name] = max(best[name], repeats[name] / (time.perf_counter() - t0))
     return best
 
 
@@ -212,25 +210,22 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False) 
     )
     print(
         "FLOPs counted by FlopCounterMode (forward + backward); GEMM rate: the step's own matrix products "
-        "and convolutions replayed alone, fp32, same run"
+        "and convolutions replayed alone, fp32, timed in the same interleaved rounds"
     )
     for preset, batch_size, steps in presets:
         ours, theirs = training_pair(bank, dataset_meta, preset, batch_size, device, amp)
-        figures = {}
+        figures, runs, repeats = {}, {}, {}
         for name, trainer in (("egoavflow", ours), ("diffusion", theirs)):
-            flops, shapes = trainer.flops_and_gemms()
-            figures[name] = {
-                "flops": flops,
-                "gemm": gemm_rate(shapes, device),
-                "params": n_params(trainer.policy),
-            }
-        rates = interleaved_rates(
-            {"egoavflow": ours, "diffusion": theirs}, {"egoavflow": steps, "diffusion": steps}, device
-        )
+            flops, calls = trainer.flops_and_gemms()
+            gemm_flops, replay = gemm_replay(calls, device)
+            figures[name] = {"flops": flops, "gemm_flops": gemm_flops, "params": n_params(trainer.policy)}
+            runs[name], runs[f"{name} GEMM"] = trainer.step, replay
+            repeats[name] = repeats[f"{name} GEMM"] = steps
+        rates = interleaved_rates(runs, repeats, device)
         for name in ("egoavflow", "diffusion"):
             f = figures[name]
             achieved = f["flops"] * rates[name]
-            f["achieved"] = achieved
+            f["achieved"], f["gemm"] = achieved, f["gemm_flops"] * rates[f"{name} GEMM"]
             print(
                 f"{preset:>8} (batch {batch_size}) {name:>9}: {f['params'] / 1e6:7.2f} M params "
                 f"{rates[name]:7.2f} steps/s | {f['flops'] / batch_size / 1e9:7.3f} GFLOP/sample | "
