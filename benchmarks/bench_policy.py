@@ -180,8 +180,9 @@ def diffusion_like(cfg: EgoAVFlowConfig, target_params: int, device: str) -> Dif
         dcfg.output_features = {ACTION: PolicyFeature(FeatureType.ACTION, (19,))}
         policy = DiffusionPolicy(dcfg)
         gap = abs(n_params(policy) - target_params)
-        if best is None or gap < best[0]:
-            best = (gap, policy)
+        if best is not None and gap >= best[0]:
+            break  # parameters grow with the width: every wider U-Net is further away
+        best = (gap, policy)
     return best[1].to(device)
 
 
@@ -202,7 +203,7 @@ def training_pair(bank, dataset_meta, preset: str, batch_size: int, device: str,
     return Trainer(policy, batch, device, amp), Trainer(baseline, dbatch, device, amp)
 
 
-def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False) -> None:
+def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, rounds: int = 3) -> None:
     precision = "bf16 autocast" if amp else "fp32"
     print(
         f"\n== training steps/s, {precision} (same batches; diffusion: state + flow as environment state;"
@@ -221,7 +222,7 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False) 
             figures[name] = {"flops": flops, "gemm_flops": gemm_flops, "params": n_params(trainer.policy)}
             runs[name], runs[f"{name} GEMM"] = trainer.step, replay
             repeats[name] = repeats[f"{name} GEMM"] = steps
-        rates = interleaved_rates(runs, repeats, device)
+        rates = interleaved_rates(runs, repeats, device, rounds)
         for name in ("egoavflow", "diffusion"):
             f = figures[name]
             achieved = f["flops"] * rates[name]
@@ -427,6 +428,7 @@ def main() -> None:
         "--only", choices=("all", "training", "loading", "inference"), default="all", help="figures to run"
     )
     parser.add_argument("--profile", action="store_true", help="also profile one training step per preset")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds (best kept)")
     parser.add_argument("--presets", default="small,default", help="comma-separated presets to train")
     parser.add_argument("--small-steps", type=int, default=5, help="timed steps per round, small preset")
     parser.add_argument("--default-steps", type=int, default=1, help="timed steps per round, default preset")
@@ -462,9 +464,9 @@ def main() -> None:
         if args.only in ("all", "inference"):
             bench_inference(bank, dataset.meta, args.device)
         if args.only in ("all", "training"):
-            bench_training(bank, dataset.meta, args.device, presets)
+            bench_training(bank, dataset.meta, args.device, presets, rounds=args.rounds)
             if args.device.startswith("cuda"):
-                bench_training(bank, dataset.meta, args.device, presets, amp=True)
+                bench_training(bank, dataset.meta, args.device, presets, amp=True, rounds=args.rounds)
             if args.profile:
                 profile_training(bank, dataset.meta, args.device, presets)
     finally:
