@@ -104,8 +104,9 @@ def test_sampled_actions_match_the_reference(reference_policy):
 
 
 def test_bf16_autocast_follows_fp32_on_a_fixed_batch(reference_policy):
-    """``--policy.use_amp=true`` (accelerate's bf16 autocast): each model's loss within 3 % of fp32 and the
-    gradients pointing the same way (cosine > 0.99); bf16 keeps 8 mantissa bits, ~0.4 % per rounding."""
+    """``--policy.use_amp=true`` (accelerate's bf16 autocast): each model's loss within 0.2 % of fp32 and
+    the gradients pointing the same way (cosine > 0.999). bf16 keeps 8 mantissa bits (~0.4 % per
+    rounding), averaged over the loss's elements; measured here: 0.002-0.005 %."""
     batch = reference_batch(reference_policy, batch_size=16)
     reference_policy.train()
     results = []
@@ -120,6 +121,6 @@ def test_bf16_autocast_follows_fp32_on_a_fixed_batch(reference_policy):
         results.append((info, grads))
     (info32, grad32), (info16, grad16) = results
     for key in ("loss_robot", "loss_flow", "loss_view"):
-        assert info16[key] == pytest.approx(info32[key], rel=0.03), (key, info16[key], info32[key])
-    assert torch.nn.functional.cosine_similarity(grad16, grad32, dim=0) > 0.99
+        assert info16[key] == pytest.approx(info32[key], rel=2e-3), (key, info16[key], info32[key])
+    assert torch.nn.functional.cosine_similarity(grad16, grad32, dim=0) > 0.999
     assert not torch.equal(grad16, grad32)  # autocast did run in bf16
