@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+from lerobot_egoavflow import lerobot_compat
 from lerobot_egoavflow.experiments.benchmark.stages import demonstration_start_pose
 from lerobot_egoavflow.experiments.stages import console_script, run_logged, warmup_steps
 
@@ -81,7 +82,7 @@ def train(dataset_root: Path, out_dir: Path, steps: int, batch_size: int, seed: 
         ],
         log,
     )
-    return out_dir / "checkpoints" / "last" / "pretrained_model"
+    return lerobot_compat.pretrained_model_dir(out_dir)
 
 
 def evaluate(
@@ -134,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     if not dataset_root.exists():
         print(f"[2/4] converting -> {dataset_root}")
         convert(raw_dir, dataset_root)
-    policy_dir = train_dir / "checkpoints" / "last" / "pretrained_model"
+    policy_dir = lerobot_compat.pretrained_model_dir(train_dir)
     if not policy_dir.exists():
         print(
             f"[3/4] lerobot-train --policy.type=egoavflow (small preset, {args.steps} steps) -> {train_dir}"

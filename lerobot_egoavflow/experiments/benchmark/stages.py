@@ -5,13 +5,13 @@ runs them for every task and writes the outputs (:mod:`.reports`)."""
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
+from lerobot_egoavflow import lerobot_compat
 from lerobot_egoavflow.experiments.benchmark.config import (
     METHOD_LABELS,
     METHOD_VIEW_SAMPLING,
@@ -41,11 +41,8 @@ from lerobot_egoavflow.experiments.stages import console_script, run_logged, war
 
 
 def trained_policy_dir(train_dir: Path) -> Path:
-    """The policy ``lerobot-train --output_dir=train_dir`` saved last: the one place that knows
-    lerobot-train's checkpoint layout (``checkpoints/last/pretrained_model``, its training state beside)."""
-    from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, PRETRAINED_MODEL_DIR
-
-    return train_dir / CHECKPOINTS_DIR / LAST_CHECKPOINT_LINK / PRETRAINED_MODEL_DIR
+    """The policy ``lerobot-train --output_dir=train_dir`` saved last (LeRobot's checkpoint layout)."""
+    return lerobot_compat.pretrained_model_dir(train_dir)
 
 
 def stage_demos(
@@ -92,10 +89,7 @@ def stage_dataset(task: str, task_dir: Path, raw: Path, state: TaskState) -> Pat
 
 def _last_step(train_dir: Path) -> int:
     """The training step of lerobot-train's last checkpoint in ``train_dir`` (0 before the first)."""
-    from lerobot.utils.constants import TRAINING_STATE_DIR, TRAINING_STEP
-
-    step_file = trained_policy_dir(train_dir).parent / TRAINING_STATE_DIR / TRAINING_STEP
-    return json.loads(step_file.read_text())["step"] if step_file.exists() else 0
+    return lerobot_compat.last_training_step(train_dir)
 
 
 def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfig, state: TaskState) -> Path:
