@@ -59,7 +59,9 @@ def reference_batch(policy: EgoAVFlowPolicy, batch_size: int = 5) -> dict[str, t
 def reference_policy() -> EgoAVFlowPolicy:
     policy = tiny_policy()
     missing, unexpected = policy.load_state_dict(reference_state_dict(), strict=False)
-    assert not unexpected and all(k.startswith("stats.") for k in missing), (missing, unexpected)
+    # Normalisation statistics and the training-noise stream's seed and counter are not weights.
+    not_weights = ("stats.", "noise_seed", "optimizer_steps")
+    assert not unexpected and all(k.startswith(not_weights) for k in missing), (missing, unexpected)
     return policy
 
 
@@ -77,7 +79,9 @@ def test_training_loss_and_gradients_match_the_reference(reference_policy):
     """fp32 loss of the fixed batch, seeds and weights within 1e-5 of the reference, gradients within 1e-4
     relative (the same noise and timesteps are drawn in the same order)."""
     expected = REFERENCE["expected"]
-    reference_policy.train()
+    # In eval mode the forward draws its noise and timesteps from the global generator, as the reference
+    # was recorded (training-mode forwards draw from the policy's own resumable stream instead).
+    reference_policy.eval()
     torch.manual_seed(11)
     loss, info = reference_policy.forward(reference_batch(reference_policy))
     loss.backward()
@@ -108,7 +112,7 @@ def test_bf16_autocast_follows_fp32_on_a_fixed_batch(reference_policy):
     the gradients pointing the same way (cosine > 0.999). bf16 keeps 8 mantissa bits (~0.4 % per
     rounding), averaged over the loss's elements; measured here: 0.002-0.005 %."""
     batch = reference_batch(reference_policy, batch_size=16)
-    reference_policy.train()
+    reference_policy.eval()  # both forwards draw the same noise from the reseeded global generator
     results = []
     for autocast in (False, True):
         reference_policy.zero_grad()
