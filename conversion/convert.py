@@ -207,10 +207,11 @@ def convert_episode(
         )
     alignment = align_world_to_marker(raw.T_world_cam[det_frames], T_cam_marker, opts.alignment)
     T_marker_cam = alignment.apply(raw.T_world_cam)
+    inliers = alignment.inliers  # board detections the alignment kept (outliers would inflate the spread)
     check_camera_motion(
         name,
-        invert_transform(T_cam_marker),
-        T_marker_cam[det_frames],
+        invert_transform(T_cam_marker)[inliers],
+        T_marker_cam[det_frames][inliers],
         alignment.scale,
         alignment.scale_estimated,
         opts.plausibility,
