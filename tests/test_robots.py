@@ -1,7 +1,9 @@
 """Robot models: known FK answers, IK round trips, joint limits, posed meshes, rays and MuJoCo."""
 
 import dataclasses
+import importlib.resources
 import math
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -11,7 +13,10 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from lerobot_egoavflow.geometry import rotation_angle, transform_points
 from lerobot_egoavflow.robots import (
+    DEFAULT_MANIPULATION_ARM,
+    MANIPULATION_ARMS,
     WIDOWX_250S,
+    WIDOWX_AI,
     Z1_D435,
     IKConfig,
     RobotConfig,
@@ -20,7 +25,12 @@ from lerobot_egoavflow.robots import (
 )
 
 torch.set_num_threads(1)
-ROBOTS = [WIDOWX_250S, Z1_D435]
+ROBOTS = [WIDOWX_AI, WIDOWX_250S, Z1_D435]
+# The links each finger joint moves, per arm with a gripper (left, right).
+FINGER_LINKS = {
+    "wx250s": ("left_finger_link", "right_finger_link"),
+    "widowx_ai": ("carriage_left", "carriage_right"),
+}
 
 
 @pytest.fixture(scope="module", params=ROBOTS, ids=lambda c: c.name)
@@ -31,6 +41,11 @@ def kin(request) -> RobotKinematics:
 @pytest.fixture(scope="module")
 def widowx() -> RobotKinematics:
     return RobotKinematics(WIDOWX_250S)
+
+
+@pytest.fixture(scope="module")
+def widowx_ai() -> RobotKinematics:
+    return RobotKinematics(WIDOWX_AI)
 
 
 # ---------------------------------------------------------------- elementary transforms, by hand
@@ -54,6 +69,61 @@ def test_widowx_zero_pose_tool_point(widowx):
     assert T.shape == (1, 4, 4)
     np.testing.assert_allclose(T[0, :3, 3], [0.458325, 0.0, 0.36065], atol=1e-6)
     np.testing.assert_allclose(T[0, :3, :3], np.eye(3), atol=1e-6)
+
+
+def test_widowx_ai_zero_pose_tool_point_from_the_mjcf_numbers(widowx_ai):
+    """Joint zero is the folded rest pose; the tool point is the sum of the MJCF's body offsets."""
+    T = widowx_ai.forward(np.zeros(6))[0]
+    x = 0.02 - 0.264 + 0.245 + 0.06775 + 0.02895 + 0.156
+    z = 0.05725 + 0.04625 + 0.06 + 0.0455 - 0.0455
+    np.testing.assert_allclose(T[:3, 3], [x, 0.0, z], atol=1e-9)
+    np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=1e-12)
+    # joint_1 turns about +y: a quarter turn stands the upper arm up and carries the elbow overhead.
+    T_elbow = widowx_ai.forward(np.array([0.0, np.pi / 2, 0, 0, 0, 0]), link="link_3")[0]
+    np.testing.assert_allclose(T_elbow[:3, 3], [0.02, 0.0, 0.05725 + 0.04625 + 0.264], atol=1e-5)
+
+
+def test_widowx_ai_tool_point_is_where_the_fingertips_meet(widowx_ai):
+    """With the jaws closed, the tool point lies between the two finger meshes, at their tips."""
+    q = widowx_ai.random_joints(3, np.random.default_rng(4))
+    closed = WIDOWX_AI.gripper_range[0]
+    vertices = widowx_ai.posed_vertices(q, finger_b=closed)
+    T_tool = widowx_ai.forward(q, finger_b=closed)
+    for side in ("carriage_left", "carriage_right"):
+        sel = widowx_ai.vertex_link_index == widowx_ai.link_names.index(side)
+        local = transform_points(np.linalg.inv(T_tool), vertices[:, sel])  # finger points in the tool frame
+        np.testing.assert_allclose(local[..., 0].max(axis=1), 0.0, atol=1.5e-3)  # tips reach the tool plane
+        assert np.all(np.abs(local[..., 1]).min(axis=1) < 1.5e-3)  # the inner faces touch the centre line
+        assert np.all(np.abs(local[..., 1]).max(axis=1) > 0.02)  # each finger on its own side
+    centre_y = [
+        transform_points(np.linalg.inv(T_tool), vertices[:, widowx_ai.vertex_link_index == i])[..., 1].mean()
+        for i in (widowx_ai.link_names.index("carriage_left"), widowx_ai.link_names.index("carriage_right"))
+    ]
+    assert centre_y[0] > 0.01 and centre_y[1] < -0.01
+
+
+def test_widowx_ai_fingers_follow_the_gripper_command(widowx_ai):
+    closed, opened = WIDOWX_AI.gripper_range
+    frames = widowx_ai.forward_all(np.zeros((2, 6)), finger_b=np.array([closed, opened]))
+    # Each carriage starts 23 mm off the centre line and slides outwards by its joint value.
+    np.testing.assert_allclose(frames["carriage_left"][:, 1, 3], [0.023 + closed, 0.023 + opened], atol=1e-9)
+    np.testing.assert_allclose(
+        frames["carriage_right"][:, 1, 3], [-0.023 - closed, -0.023 - opened], atol=1e-9
+    )
+    np.testing.assert_allclose(WIDOWX_AI.finger_position([1.0, 0.0]), [closed, opened])
+
+
+def test_widowx_ai_meshes_are_the_vendor_stls(widowx_ai):
+    """The posed mesh is the MJCF's visual geometry: every STL it names, at full resolution."""
+    import trimesh
+
+    mjcf_dir = WIDOWX_AI.mjcf_path.parent
+    used = ["base_link", "link_1", "link_2", "link_3", "link_4", "link_5", "link_6", "camera_mount_d405"]
+    used += ["carriage_left", "gripper_left", "carriage_right", "gripper_right"]
+    n_faces = sum(len(trimesh.load(mjcf_dir / f"{name}.stl", force="mesh").faces) for name in used)
+    assert len(widowx_ai.faces) == n_faces + 12  # plus the camera housing, a box in the MJCF
+    assert WIDOWX_AI.mjcf_path.is_relative_to(Path(str(importlib.resources.files("trossen_arm_sim"))))
+    assert WIDOWX_AI.model_files()[0] == WIDOWX_AI.mjcf_path and len(WIDOWX_AI.model_files()) > 10
 
 
 def test_z1_camera_at_home_matches_hand_derivation():
@@ -251,14 +321,26 @@ def test_fingers_move_with_the_gripper_command(widowx):
 
 # ---------------------------------------------------------------- MuJoCo
 def _mujoco_model(cfg: RobotConfig) -> mujoco.MjModel:
-    return mujoco.MjSpec.from_string(cfg.urdf_path.read_text()).compile()
+    """MuJoCo's own reading of the arm's description: the shipped URDF, or the vendor's MJCF."""
+    return mujoco.MjSpec.from_file(str(cfg.urdf_path)).compile()
 
 
-def test_mujoco_loads_urdf_and_agrees_on_fk(kin):
+def _mujoco_pose(model: mujoco.MjModel, data: mujoco.MjData, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Position and rotation of a body, or of a site (the MJCF's tool frame), in MuJoCo's world."""
+    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name) >= 0:
+        site = model.site(name).id
+        return data.site_xpos[site], data.site_xmat[site].reshape(3, 3)
+    body = model.body(name).id
+    return data.xpos[body], data.xmat[body].reshape(3, 3)
+
+
+def test_mujoco_loads_the_description_and_agrees_on_fk(kin):
     cfg = kin.config
     model = _mujoco_model(cfg)
     data = mujoco.MjData(model)
-    names = [model.body(i).name for i in range(model.nbody)]
+    names = [model.body(i).name for i in range(model.nbody)] + [
+        model.site(i).name for i in range(model.nsite)
+    ]
     assert cfg.tool_link in names, "bodies were fused: the URDF must keep fusestatic off"
     visual = [g for g in range(model.ngeom) if model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0]
     assert len(visual) == len(kin.primitive_meshes), "visual geoms were discarded"
@@ -271,11 +353,11 @@ def test_mujoco_loads_urdf_and_agrees_on_fk(kin):
         for name in cfg.gripper_joint_names:
             data.qpos[model.joint(name).qposadr[0]] = finger[i]
         mujoco.mj_kinematics(model, data)
-        links = [cfg.tool_link] + (["left_finger_link", "right_finger_link"] if finger is not None else [])
+        links = [cfg.tool_link, *FINGER_LINKS.get(cfg.name, ())]
         for link in links:
-            body = model.body(link).id
-            np.testing.assert_allclose(data.xpos[body], T_ours[link][i, :3, 3], atol=1e-6)
-            np.testing.assert_allclose(data.xmat[body].reshape(3, 3), T_ours[link][i, :3, :3], atol=1e-6)
+            xpos, xmat = _mujoco_pose(model, data, link)
+            np.testing.assert_allclose(xpos, T_ours[link][i, :3, 3], atol=1e-6)
+            np.testing.assert_allclose(xmat, T_ours[link][i, :3, :3], atol=1e-6)
 
 
 def test_mujoco_simulates_the_model_stably(kin):
@@ -297,6 +379,8 @@ def test_mujoco_simulates_the_model_stably(kin):
 # ---------------------------------------------------------------- configs
 def test_configs_registry_and_placement():
     assert get_robot_config("wx250s") is WIDOWX_250S and get_robot_config("z1_d435") is Z1_D435
+    assert get_robot_config("widowx_ai") is WIDOWX_AI and WIDOWX_AI.vendor_model == "wxai_v0"
+    assert DEFAULT_MANIPULATION_ARM == "widowx_ai" and set(MANIPULATION_ARMS) == {"widowx_ai", "wx250s"}
     with pytest.raises(KeyError, match="known robots"):
         get_robot_config("ur5")
     for cfg in ROBOTS:
@@ -305,6 +389,7 @@ def test_configs_registry_and_placement():
         np.testing.assert_allclose(T[:3, 2], [0, 0, -1], atol=1e-12)  # base up = out of the table = -z_marker
     # Both arms face the board from its near side, the Z1 behind the WidowX (where the person stood).
     np.testing.assert_allclose(WIDOWX_250S.T_marker_base[:3, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(WIDOWX_AI.T_marker_base, WIDOWX_250S.T_marker_base, atol=1e-12)
     np.testing.assert_allclose(Z1_D435.T_marker_base[:3, 0], [0, 1, 0], atol=1e-12)
     assert Z1_D435.T_marker_base[1, 3] < WIDOWX_250S.T_marker_base[1, 3] < 0.0
     assert WIDOWX_250S.control_hz == Z1_D435.control_hz == 4.0
@@ -320,6 +405,33 @@ def test_bad_configs_are_refused():
         RobotKinematics(dataclasses.replace(Z1_D435, joint_upper=(*Z1_D435.joint_upper[:5], 2.0)))
     with pytest.raises(ValueError, match="tool_link"):
         RobotKinematics(dataclasses.replace(Z1_D435, tool_link="camera_depth_frame"))
+    # The WidowX AI's numbers are checked against the vendor's MJCF.
+    with pytest.raises(ValueError, match=r"wxai_follower.xml: joint 'joint_2' limits .* differ"):
+        RobotKinematics(
+            dataclasses.replace(
+                WIDOWX_AI, joint_upper=(*WIDOWX_AI.joint_upper[:2], 2.0, 1.5708, 1.5708, 3.14159)
+            )
+        )
+    with pytest.raises(ModuleNotFoundError, match="pip install no_such_vendor_pkg"):
+        _ = dataclasses.replace(WIDOWX_AI, mjcf=("no_such_vendor_pkg", "arm.xml")).mjcf_path
+    with pytest.raises(ValueError, match="exactly one of urdf and mjcf"):
+        dataclasses.replace(WIDOWX_AI, urdf="wx250s.urdf")
+
+
+def test_mjcf_outside_the_supported_subset_is_refused(tmp_path):
+    from lerobot_egoavflow.robots.mjcf_urdf import urdf_from_mjcf
+
+    path = tmp_path / "arm.xml"
+    path.write_text(
+        '<mujoco><compiler angle="radian"/><worldbody><body name="a"><body name="b" pos="0 0 0.1">'
+        '<joint name="j" axis="0 0 1" pos="0.01 0 0" range="-1 1"/></body></body></worldbody></mujoco>'
+    )
+    with pytest.raises(ValueError, match=r"arm.xml: joint 'j' is off its body's origin"):
+        urdf_from_mjcf(path, {"j": 1.0})
+    path.write_text(path.read_text().replace(' pos="0.01 0 0"', ""))
+    with pytest.raises(ValueError, match=r"arm.xml: no velocity limit given for joint 'j'"):
+        urdf_from_mjcf(path, {})
+    assert 'type="revolute"' in urdf_from_mjcf(path, {"j": 1.0})
 
 
 def test_ik_config_tolerances_are_honoured():

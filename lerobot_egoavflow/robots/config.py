@@ -1,6 +1,7 @@
 """Robot descriptions shared by the simulation, the sampler and the hardware drivers.
 
-One frozen ``RobotConfig`` per arm: which URDF, which links matter (base, tool, camera), the
+One frozen ``RobotConfig`` per arm: which URDF (or a vendor's MJCF read from its installed package),
+which links matter (base, tool, camera), the
 actuated joints with their limits, the control rate and where the arm stands in the marker frame.
 Joint numbers repeat the URDF's on purpose: drivers and samplers read them without parsing XML, and
 ``RobotKinematics`` checks that both agree.
@@ -10,6 +11,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -22,7 +25,8 @@ from lerobot_egoavflow.geometry import make_transform
 class RobotConfig:
     # Registry key and the `robot_type` written into datasets, e.g. "wx250s".
     name: str
-    # URDF file name under `configs/robots/` (located with `lerobot_egoavflow.configs.config_path`).
+    # URDF file name under `configs/robots/` (located with `lerobot_egoavflow.configs.config_path`);
+    # empty when the arm is described by a vendor's MJCF (`mjcf`).
     urdf: str
     # Root link of the URDF; every pose this package returns for the arm is in this frame.
     base_link: str
@@ -41,7 +45,7 @@ class RobotConfig:
     control_hz: float = 4.0
     # Prismatic finger joints (WidowX: two jaws, each its distance from the centre line); empty if none.
     gripper_joint_names: tuple[str, ...] = ()
-    # Per-jaw finger position (closed, open), metres; None for an arm without a gripper.
+    # Per-jaw finger joint position (closed, open), metres; None for an arm without a gripper.
     gripper_range: tuple[float, float] | None = None
     # Camera optical frame link (x right, y down, z forward) for a camera arm; None otherwise.
     camera_link: str | None = None
@@ -50,11 +54,17 @@ class RobotConfig:
     base_xyz_in_marker: tuple[float, float, float] = (0.0, 0.0, 0.0)
     base_rpy_in_marker: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # Interface the real arm speaks, for the hardware drivers: "dynamixel" (LeRobot's Dynamixel motor
-    # bus, Interbotix servos) or "unitree_z1_sdk" (Unitree's `unitree_arm_interface` over UDP).
+    # bus, Interbotix servos), "trossen_arm" (Trossen's driver, Ethernet) or "unitree_z1_sdk"
+    # (Unitree's `unitree_arm_interface` over UDP).
     driver: str = ""
     # Vendor's nominal reach (m) and payload (kg): sanity bounds for samplers and task design.
     reach_m: float = 0.0
     payload_kg: float = 0.0
+    # Vendor's MJCF as (installed Python package, file inside it), used instead of `urdf`: the
+    # kinematics read a URDF generated from it (`robots.mjcf_urdf`), the simulation loads it as is.
+    mjcf: tuple[str, str] | None = None
+    # The vendor driver's model name of the arm (e.g. `trossen_arm.Model.wxai_v0`); empty if none.
+    vendor_model: str = ""
     # Where the numbers come from.
     notes: str = field(default="", compare=False)
 
@@ -79,6 +89,8 @@ class RobotConfig:
             )
         if self.control_hz <= 0:
             raise ValueError(f"RobotConfig {self.name!r}: control_hz must be positive")
+        if bool(self.urdf) == (self.mjcf is not None):
+            raise ValueError(f"RobotConfig {self.name!r}: give exactly one of urdf and mjcf")
 
     @property
     def dof(self) -> int:
@@ -98,9 +110,46 @@ class RobotConfig:
         return np.asarray(self.home_qpos, dtype=np.float64)
 
     @property
-    def urdf_path(self):
-        """Absolute path of the shipped URDF."""
+    def urdf_path(self) -> Path:
+        """Absolute path of the shipped URDF (for an MJCF arm: of the MJCF, which the URDF is made from)."""
+        if self.mjcf is not None:
+            return self.mjcf_path
         return config_path(f"robots/{self.urdf}")
+
+    @property
+    def mjcf_path(self) -> Path:
+        """Absolute path of the vendor's MJCF inside its installed package."""
+        if self.mjcf is None:
+            raise ValueError(f"robot {self.name!r} is described by a URDF, not an MJCF")
+        package, relative = self.mjcf
+        try:
+            path = Path(str(files(package).joinpath(relative)))
+        except ModuleNotFoundError:
+            raise ModuleNotFoundError(
+                f"robot {self.name!r}: its model files come from the Python package {package!r}, which is "
+                f"not installed (pip install {package})"
+            ) from None
+        if not path.is_file():
+            raise FileNotFoundError(f"robot {self.name!r}: {path} is missing from the package {package!r}")
+        return path
+
+    def urdf_xml(self) -> str:
+        """The URDF text the kinematics parse: the shipped file, or the one generated from the MJCF."""
+        if self.mjcf is None:
+            return self.urdf_path.read_text()
+        from lerobot_egoavflow.robots.mjcf_urdf import urdf_from_mjcf
+
+        limits = dict(zip(self.joint_names, self.velocity_limits, strict=True))
+        # The MJCF has no speed limits; finger joints get the arm's slowest (they are never rate-limited).
+        limits.update({name: min(self.velocity_limits) for name in self.gripper_joint_names})
+        return urdf_from_mjcf(self.mjcf_path, limits)
+
+    def model_files(self) -> list[Path]:
+        """Every file the arm's geometry is read from (cache keys): the URDF, or the MJCF and its meshes."""
+        if self.mjcf is None:
+            return [self.urdf_path]
+        mjcf = self.mjcf_path
+        return [mjcf, *sorted(p for p in mjcf.parent.iterdir() if p.suffix.lower() == ".stl")]
 
     @property
     def T_marker_base(self) -> np.ndarray:
@@ -171,11 +220,48 @@ Z1_D435 = RobotConfig(
     notes="Unitree Z1 with a RealSense D435 at link06 + (0.15, 0, 0.05); optical frame 0.025 m ahead.",
 )
 
-ROBOT_CONFIGS: dict[str, RobotConfig] = {cfg.name: cfg for cfg in (WIDOWX_250S, Z1_D435)}
+# Trossen WidowX AI (`wxai_v0`, follower with the standard gripper), the paper's manipulation arm and
+# the default of the simulation. Kinematics and meshes are Trossen's published MJCF and STL files
+# from the installed `trossen_arm_sim` package (Apache-2.0, see configs/robots/README.md). Joint
+# zero is the folded rest pose (upper arm pointing back along -x), so joint_1 and joint_2 count up
+# from 0. The tool link is the MJCF's `ee_site`, on the gripper's centre line where the fingertips
+# meet: the gripper-equivalent pose of the paper. Each carriage slides 0 (closed, jaws touching) to
+# 0.044 m (open, 88 mm jaw); the driver's single gripper joint is the left carriage.
+WIDOWX_AI = RobotConfig(
+    name="widowx_ai",
+    urdf="",
+    mjcf=("trossen_arm_sim", "assets/wxai_follower.xml"),
+    base_link="base_link",
+    tool_link="ee_site",
+    joint_names=("joint_0", "joint_1", "joint_2", "joint_3", "joint_4", "joint_5"),
+    joint_lower=(-3.05433, 0.0, 0.0, -1.5708, -1.5708, -3.14159),
+    joint_upper=(3.05433, 3.14159, 2.35619, 1.5708, 1.5708, 3.14159),
+    # The controller's joint limit table (`trossen_arm` reads it from the arm): 3.14 rad/s.
+    velocity_limits=(3.14,) * 6,
+    # The same tool pose as the WidowX 250's home: ~0.3 m ahead, ~0.2 m up, fingers tilted down.
+    home_qpos=(0.0, 0.8923, 1.0752, -0.9829, 0.0, 0.0),
+    gripper_joint_names=("left_carriage_joint", "right_carriage_joint"),
+    gripper_range=(0.0, 0.044),
+    base_xyz_in_marker=(0.078, -0.20, 0.0),
+    base_rpy_in_marker=(math.pi, 0.0, math.pi / 2),
+    driver="trossen_arm",
+    vendor_model="wxai_v0",
+    # Reach: summed link offsets of the MJCF from the shoulder to the tool link.
+    reach_m=0.77,
+    payload_kg=1.5,
+    notes="Trossen WidowX AI (wxai_v0 follower); MJCF and STL meshes of trossen_arm_sim 0.2.x.",
+)
+
+ROBOT_CONFIGS: dict[str, RobotConfig] = {cfg.name: cfg for cfg in (WIDOWX_AI, WIDOWX_250S, Z1_D435)}
+
+# The manipulation arm the simulation, the demos and the benchmark use unless told otherwise.
+DEFAULT_MANIPULATION_ARM = WIDOWX_AI.name
+# The arms that may take the manipulation arm's place.
+MANIPULATION_ARMS = (WIDOWX_AI.name, WIDOWX_250S.name)
 
 
 def get_robot_config(name: str) -> RobotConfig:
-    """The shipped config of robot ``name`` ("wx250s" or "z1_d435")."""
+    """The shipped config of robot ``name`` ("widowx_ai", "wx250s" or "z1_d435")."""
     try:
         return ROBOT_CONFIGS[name]
     except KeyError:

@@ -1,9 +1,10 @@
 """Batched forward / inverse kinematics and posed collision meshes for the robot models.
 
 Built on pytorch-kinematics (FK of the whole URDF tree, Jacobian-based ``PseudoInverseIK``);
-numpy float64 in and out so callers never see torch. The posed mesh is the robot's URDF boxes and
-cylinders, meshed once, then posed for a batch of configurations by one FK call and one einsum:
-the visibility reward ray-casts it once per replan for the 24 predicted poses.
+numpy float64 in and out so callers never see torch. The posed mesh is the robot's URDF visuals
+(boxes and cylinders, or the vendor's STL meshes), meshed once, then posed for a batch of
+configurations by one FK call and one einsum: the visibility reward ray-casts it once per replan
+for the 24 predicted poses.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 import pytorch_kinematics as pk
 import torch
 import trimesh
-from pytorch_kinematics.urdf_parser_py.urdf import URDF, Box, Cylinder
+from pytorch_kinematics.urdf_parser_py.urdf import URDF, Box, Cylinder, Mesh
 from scipy.spatial.transform import Rotation
 
 from lerobot_egoavflow.geometry import make_transform, rotation_angle
@@ -90,6 +91,19 @@ def _strip_mujoco_element(urdf_xml: str) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+def _load_mesh(geometry: Mesh, description, link: str) -> trimesh.Trimesh:
+    """A URDF mesh visual (STL / OBJ / PLY by absolute path), scaled, as one triangle mesh."""
+    try:
+        mesh = trimesh.load(geometry.filename, force="mesh")
+    except (OSError, ValueError) as err:
+        raise ValueError(
+            f"{description}: link {link!r}: cannot read mesh {geometry.filename} ({err})"
+        ) from err
+    if geometry.scale is not None:
+        mesh.apply_scale(np.asarray(geometry.scale, dtype=np.float64))
+    return mesh
+
+
 def _origin_transform(origin) -> np.ndarray:
     if origin is None:
         return np.eye(4)
@@ -123,7 +137,7 @@ class RobotKinematics:
         self._rng = np.random.default_rng(self.ik_config.seed)
         path = config.urdf_path
         try:
-            urdf_xml = _strip_mujoco_element(path.read_text())
+            urdf_xml = _strip_mujoco_element(config.urdf_xml())
             self._urdf = URDF.from_xml_string(urdf_xml)
         except (ET.ParseError, ValueError, KeyError) as err:
             raise ValueError(f"{path}: not a valid URDF ({err})") from err
@@ -406,7 +420,7 @@ class RobotKinematics:
 
     # ------------------------------------------------------------------ posed meshes
     def _build_link_meshes(self, sections: int) -> None:
-        """Mesh every visual box / cylinder once in its link's frame."""
+        """Mesh every visual (box, cylinder, mesh file) once in its link's frame."""
         vertices, faces, vertex_link, face_link = [], [], [], []
         self._primitives: list[tuple[str, trimesh.Trimesh]] = []
         n_vertices = 0
@@ -419,10 +433,12 @@ class RobotKinematics:
                     mesh = trimesh.creation.cylinder(
                         radius=geometry.radius, height=geometry.length, sections=sections
                     )
+                elif isinstance(geometry, Mesh):
+                    mesh = _load_mesh(geometry, self.config.urdf_path, link.name)
                 else:
                     raise ValueError(
                         f"{self.config.urdf_path}: link {link.name!r} has a {type(geometry).__name__} "
-                        "visual; only box and cylinder primitives are supported"
+                        "visual; only boxes, cylinders and mesh files are supported"
                     )
                 mesh.apply_transform(_origin_transform(visual.origin))
                 self._primitives.append((link.name, mesh))
@@ -439,7 +455,7 @@ class RobotKinematics:
 
     @property
     def primitive_meshes(self) -> list[tuple[str, trimesh.Trimesh]]:
-        """Each visual box / cylinder as ``(link name, mesh in that link's frame)``, URDF order."""
+        """Each visual (box, cylinder, mesh file) as ``(link name, mesh in its link's frame)``, URDF order."""
         return self._primitives
 
     @property
