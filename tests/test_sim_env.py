@@ -199,6 +199,22 @@ def test_env_config_features_are_the_dataset_contract():
         EgoAVFlowEnvConfig(task="laundry")
 
 
+def test_the_arm_is_the_widowx_ai_unless_the_config_picks_the_wx250s(env):
+    assert env.arm == "widowx_ai" and env.wx.config.mjcf is not None
+    assert EgoAVFlowEnvConfig(task="spray").gym_kwargs["arm"] == "widowx_ai"
+    assert EgoAVFlowEnvConfig(task="spray", arm="wx250s").gym_kwargs["arm"] == "wx250s"
+    with pytest.raises(ValueError, match=r"--env\.arm must be one of \['widowx_ai', 'wx250s'\]"):
+        EgoAVFlowEnvConfig(task="spray", arm="ur5")
+    old = EgoAVFlowEnv("spray", episode_length=2, pixels=False, arm="wx250s", **SMALL)
+    try:
+        assert old.wx.config.name == "wx250s" and old.library is not env.library
+        obs, _ = old.reset(seed=0)
+        _, _, _, _, info = old.step(hold_action(old))
+        assert not info["gripper_unreachable"] and old.observation_space.contains(obs)
+    finally:
+        old.close()
+
+
 def test_lerobot_builds_the_env_by_type_and_its_observations_map_to_dataset_keys():
     cfg = EnvConfig.get_choice_class("egoavflow")(
         task="spray",
@@ -252,7 +268,7 @@ def test_arm_starts_at_the_reachable_pose_given_as_start_pose(env):
     """``wx_start_pose``: a pose the WidowX can reach (posed here by forward kinematics from known
     joints) is where every episode starts; an unreachable one gives the nearest reachable start."""
     sc = env.scene
-    q_known = np.array([0.3, -0.3, 0.4, 0.2, 0.6, -0.2])
+    q_known = env.wx_config.home + np.array([0.3, 0.2, -0.2, 0.2, 0.4, -0.2])
     sc.set_arm_qpos(env.wx, q_known, 0.03)
     mujoco.mj_kinematics(sc.model, sc.data)
     T_marker_gripper = T_MARKER_WORLD @ sc.body_pose(env.wx.tool_body) @ T_TOOL_GRIPPER

@@ -13,10 +13,12 @@ from lerobot_egoavflow.geometry import (
     rotation_angle,
     transform_points,
 )
-from lerobot_egoavflow.robots.config import WIDOWX_250S, Z1_D435
+from lerobot_egoavflow.robots.config import WIDOWX_250S, WIDOWX_AI, Z1_D435
 from lerobot_egoavflow.robots.kinematics import RobotKinematics
 from lerobot_egoavflow.sim.camera_render import RayCastCamera, points_in_view, segment_visible
 from lerobot_egoavflow.sim.scene import (
+    GROUP_COLLISION,
+    GROUP_WIDOWX,
     T_MARKER_WORLD,
     T_WORLD_MARKER,
     Fixture,
@@ -37,7 +39,7 @@ WALL = Fixture("wall", (Geom("box", (0.1, 0.005, 0.1), (0.3, -0.4, 0.1)),))
 @pytest.fixture(scope="module")
 def scene():
     sc = SimScene((WALL,), (BOX,))
-    sc.set_arm_qpos(sc.wx, WIDOWX_250S.home, WIDOWX_250S.gripper_range[1])
+    sc.set_arm_qpos(sc.wx, sc.arm_config.home, sc.arm_config.gripper_range[1])
     sc.set_arm_qpos(sc.z1, Z1_D435.home)
     sc.set_object_pose("box", make_transform(np.eye(3), [0.3, -0.6, 0.0]))
     mujoco.mj_forward(sc.model, sc.data)
@@ -50,10 +52,48 @@ def test_bases_stand_upright_where_the_marker_calibration_puts_them(scene):
         np.testing.assert_allclose(arm.T_world_base[:3, 2], [0, 0, 1], atol=1e-12)
 
 
-@pytest.mark.parametrize("config", [WIDOWX_250S, Z1_D435], ids=lambda c: c.name)
+def test_the_widowx_ai_is_the_default_arm_and_the_wx250s_selectable(scene):
+    assert scene.arm_config is WIDOWX_AI and scene.wx.config is WIDOWX_AI
+    assert SimScene((), (BOX,), arm="wx250s").wx.config is WIDOWX_250S
+    with pytest.raises(ValueError, match="unknown manipulation arm 'z1_d435'"):
+        SimScene((), (BOX,), arm="z1_d435")
+
+
+def test_widowx_ai_meshes_are_seen_and_its_primitives_collide(scene):
+    """The STL meshes block lines of sight but touch nothing; the MJCF's capsules and boxes collide but
+    no ray cast sees them."""
+    m = scene.model
+    wx_geoms = np.flatnonzero(np.isin(m.geom_bodyid, scene.wx.bodies))
+    meshes = wx_geoms[m.geom_type[wx_geoms] == mujoco.mjtGeom.mjGEOM_MESH]
+    assert len(meshes) == 12
+    assert np.all(m.geom_group[meshes] == GROUP_WIDOWX)
+    assert np.all((m.geom_contype[meshes] == 0) & (m.geom_conaffinity[meshes] == 0))
+    primitives = wx_geoms[m.geom_group[wx_geoms] == GROUP_COLLISION]
+    assert len(primitives) > 10 and np.all(m.geom_contype[primitives] != 0)
+    assert set(wx_geoms) == set(meshes) | set(primitives) | {
+        g for g in wx_geoms if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX and m.geom_group[g] == GROUP_WIDOWX
+    }
+    # A ray across the upper arm (link_3's mesh) from the side hits a WidowX mesh, never a primitive.
+    d = mujoco.MjData(m)
+    d.qpos[:] = scene.data.qpos
+    mujoco.mj_kinematics(m, d)
+    link_3 = m.body("wx/link_3")
+    centre = d.xpos[link_3.id] + d.xmat[link_3.id].reshape(3, 3) @ np.array([0.13, 0.0, 0.06])
+    side = d.xmat[link_3.id].reshape(3, 3)[:, 1]
+    origin = centre + 0.3 * side
+    from lerobot_egoavflow.sim.camera_render import segment_blockers
+
+    hit = segment_blockers(m, d, origin, (centre - 0.3 * side)[None])[0]
+    assert hit >= 0 and m.geom_group[hit] == GROUP_WIDOWX and m.geom_bodyid[hit] == link_3.id
+    assert m.geom_type[hit] == mujoco.mjtGeom.mjGEOM_MESH
+
+
+@pytest.mark.parametrize("config", [WIDOWX_AI, WIDOWX_250S, Z1_D435], ids=lambda c: c.name)
 def test_mujoco_links_match_the_robots_kinematics(scene, config):
-    """The attached URDF in MuJoCo and pytorch-kinematics agree on the tool / camera frame."""
-    arm = scene.wx if config is WIDOWX_250S else scene.z1
+    """The attached URDF / MJCF in MuJoCo and pytorch-kinematics agree on the tool / camera frame."""
+    if config is WIDOWX_250S:
+        scene = SimScene((WALL,), (BOX,), arm="wx250s")
+    arm = scene.z1 if config is Z1_D435 else scene.wx
     kin = RobotKinematics(config)
     d = mujoco.MjData(scene.model)
     q = kin.random_joints(5, np.random.default_rng(0), margin=0.1)
@@ -70,13 +110,12 @@ def test_mujoco_links_match_the_robots_kinematics(scene, config):
 def test_servos_reach_their_targets_within_one_control_step():
     sc = SimScene((), (BOX,))
     sc.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
-    sc.set_arm_qpos(sc.wx, WIDOWX_250S.home, 0.037)
+    wx = sc.arm_config
+    sc.set_arm_qpos(sc.wx, wx.home, wx.gripper_range[1])
     sc.set_arm_qpos(sc.z1, Z1_D435.home)
     rng = np.random.default_rng(1)
     for _ in range(4):
-        q_wx = np.clip(
-            sc.arm_qpos(sc.wx) + rng.uniform(-0.7, 0.7, 6), WIDOWX_250S.lower + 0.3, WIDOWX_250S.upper - 0.3
-        )
+        q_wx = np.clip(sc.arm_qpos(sc.wx) + rng.uniform(-0.7, 0.7, 6), wx.lower + 0.3, wx.upper - 0.3)
         q_z1 = np.clip(
             sc.arm_qpos(sc.z1) + rng.uniform(-0.7, 0.7, 6), Z1_D435.lower + 0.3, Z1_D435.upper - 0.3
         )

@@ -10,6 +10,8 @@ Example::
 
     lerobot-eval --policy.path=OUT/checkpoints/last/pretrained_model \\
         --env.type=egoavflow --env.task=spray --eval.n_episodes=10 --eval.batch_size=1
+
+The manipulation arm is the WidowX AI; ``--env.arm=wx250s`` runs the same tasks with the WidowX 250.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from lerobot.utils.constants import ACTION
 
 from lerobot_egoavflow.features import ACTION_DIM, CAMERA_POSE, DEPTH, FLOW, IMAGE, STATE
 from lerobot_egoavflow.geometry.pose_vector import CAMERA_POSE_DIM, GRIPPER_POSE_DIM
+from lerobot_egoavflow.robots.config import DEFAULT_MANIPULATION_ARM, MANIPULATION_ARMS
 from lerobot_egoavflow.sim.tasks import TASK_NAMES, Task
 
 GYM_NAMESPACE = "EgoAVFlow"
@@ -85,6 +88,8 @@ class EgoAVFlowEnvConfig(EnvConfig):
     # Marker-frame gripper pose (10-D) the WidowX starts nearest to; None: its home configuration.
     # egoavflow-benchmark passes a typical first hand pose of the training demonstrations.
     wx_start_pose: list[float] | None = None
+    # Manipulation arm: "widowx_ai" (Trossen WidowX AI, its published meshes) or "wx250s" (WidowX 250).
+    arm: str = DEFAULT_MANIPULATION_ARM
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -93,6 +98,8 @@ class EgoAVFlowEnvConfig(EnvConfig):
             raise ValueError(f"--env.task must be one of {list(TASK_NAMES)}, got {self.task!r}")
         if not 0.0 <= self.min_visible_fraction <= 1.0:
             raise ValueError(f"--env.min_visible_fraction must be in [0, 1], got {self.min_visible_fraction}")
+        if self.arm not in MANIPULATION_ARMS:
+            raise ValueError(f"--env.arm must be one of {list(MANIPULATION_ARMS)}, got {self.arm!r}")
         n_points = Task(self.task).n_points
         h, w = self.observation_height, self.observation_width
         self.features = {
@@ -134,6 +141,7 @@ class EgoAVFlowEnvConfig(EnvConfig):
             "pixels": self.pixels,
             "min_visible_fraction": self.min_visible_fraction,
             "wx_start_pose": self.wx_start_pose,
+            "arm": self.arm,
         }
 
     def get_env_processors(self):

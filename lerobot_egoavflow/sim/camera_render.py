@@ -19,13 +19,16 @@ from lerobot_egoavflow.geometry.camera import D435_COLOR, PinholeCamera
 from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
 
 ALL_GROUPS = (1, 1, 1, 1, 1, 1)
+# Geom group 5 holds collision-only shapes (``scene.GROUP_COLLISION``): no camera ever sees them.
+_UNSEEN_GROUP = 5
 _CUTOFF = 1e3  # metres; every geom of the scene is nearer
 
 
 def geomgroup_mask(include: tuple[int, ...] | None = None, exclude: tuple[int, ...] = ()) -> np.ndarray:
-    """The ``(6,)`` uint8 geom-group mask of ``mj_ray``: ``include`` (default all) minus ``exclude``."""
+    """The ``(6,)`` uint8 geom-group mask of ``mj_ray``: ``include`` (default every seen group) minus
+    ``exclude``."""
     mask = np.zeros(6, dtype=np.uint8)
-    mask[list(range(6)) if include is None else list(include)] = 1
+    mask[[g for g in range(6) if g != _UNSEEN_GROUP] if include is None else list(include)] = 1
     mask[list(exclude)] = 0
     return mask
 

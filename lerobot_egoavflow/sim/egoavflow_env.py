@@ -1,5 +1,6 @@
 """The gymnasium env: the WidowX manipulates, the Z1 moves the D435, both driven at 4 Hz by the
-paper's 19-D action (next gripper pose in the marker frame, then next camera pose).
+paper's 19-D action (next gripper pose in the marker frame, then next camera pose). The WidowX is
+the WidowX AI (Trossen's meshes) unless ``arm="wx250s"`` picks the WidowX 250.
 
 Observation (the dataset contract of :mod:`lerobot_egoavflow.features`, under LeRobot's env keys):
 
@@ -59,7 +60,7 @@ from lerobot_egoavflow.geometry.pose_vector import (
     gripper_pose10_to_transform,
 )
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform, transform_points
-from lerobot_egoavflow.robots.config import WIDOWX_250S, Z1_D435
+from lerobot_egoavflow.robots.config import DEFAULT_MANIPULATION_ARM, Z1_D435, RobotConfig
 from lerobot_egoavflow.robots.kinematics import IKConfig, RobotKinematics
 from lerobot_egoavflow.sim.camera_render import (
     RayCastCamera,
@@ -184,6 +185,7 @@ class EgoAVFlowEnv(gym.Env):
         pixels: bool = True,
         min_visible_fraction: float | None = None,
         wx_start_pose: Sequence[float] | None = None,
+        arm: str | RobotConfig = DEFAULT_MANIPULATION_ARM,
     ):
         if task not in TASK_NAMES:
             raise ValueError(f"EgoAVFlowEnv: unknown task {task!r}; choose one of {list(TASK_NAMES)}")
@@ -201,16 +203,19 @@ class EgoAVFlowEnv(gym.Env):
             self.task_spec.fixtures,
             (self.task_spec.object.model,),
             T_marker_z1_base=self.task_spec.T_marker_z1_base,
+            arm=arm,
         )
+        self.wx_config: RobotConfig = self.scene.arm_config
+        self.arm = self.wx_config.name
         self._obj = self.task_spec.object.model.name
         self.wx: ArmHandle = self.scene.wx
         self.z1: ArmHandle = self.scene.z1
-        self.wx_ik = ArmIK(WIDOWX_250S)
+        self.wx_ik = ArmIK(self.wx_config)
         self.z1_ik = ArmIK(Z1_D435)
-        self.wx_start_qpos = WIDOWX_250S.home.copy()
+        self.wx_start_qpos = self.wx_config.home.copy()
         if wx_start_pose is not None:
             self.wx_start_qpos = self.wx_start_from_pose(wx_start_pose)
-        self.library = viewpoint_library(task)
+        self.library = viewpoint_library(task, arm=self.arm)
         self.z1_start_qpos = self.library.q_z1[self.library.start_view]
 
         h, w = image_size
@@ -288,13 +293,13 @@ class EgoAVFlowEnv(gym.Env):
         T_obj = self.task_spec.sample_start(self.np_random)
         if "wx_qpos" in options:
             self._wx_target = np.clip(
-                np.asarray(options["wx_qpos"], dtype=np.float64), WIDOWX_250S.lower, WIDOWX_250S.upper
+                np.asarray(options["wx_qpos"], dtype=np.float64), self.wx_config.lower, self.wx_config.upper
             )
         if "z1_qpos" in options:
             self._z1_target = np.clip(
                 np.asarray(options["z1_qpos"], dtype=np.float64), Z1_D435.lower, Z1_D435.upper
             )
-        sc.set_arm_qpos(self.wx, self._wx_target, WIDOWX_250S.gripper_range[1])
+        sc.set_arm_qpos(self.wx, self._wx_target, self.wx_config.gripper_range[1])
         sc.set_arm_qpos(self.z1, self._z1_target)
         sc.set_object_pose(self._obj, T_obj)
         mujoco.mj_step(sc.model, sc.data, nstep=self.params.settle_steps)
@@ -389,8 +394,9 @@ class EgoAVFlowEnv(gym.Env):
             raise ValueError(f"EgoAVFlowEnv: wx_start_pose must be 10 finite numbers, got {np.shape(pose)}")
         T_marker_gripper, _ = gripper_pose10_to_transform(pose)
         T_marker_tool = T_marker_gripper @ invert_transform(T_TOOL_GRIPPER)
-        q, _, _ = self.wx_ik.solve(invert_transform(self.wx.T_marker_base) @ T_marker_tool, WIDOWX_250S.home)
-        return np.clip(q, WIDOWX_250S.lower, WIDOWX_250S.upper)
+        T_base_tool = invert_transform(self.wx.T_marker_base) @ T_marker_tool
+        q, _, _ = self.wx_ik.solve(T_base_tool, self.wx_config.home)
+        return np.clip(q, self.wx_config.lower, self.wx_config.upper)
 
     def _update_grasp(self, closed: float) -> None:
         sc, p = self.scene, self.params
@@ -416,7 +422,7 @@ class EgoAVFlowEnv(gym.Env):
         self._ever_grasped = True
 
     def _finger_target(self, closed: float) -> float:
-        lo, hi = WIDOWX_250S.gripper_range
+        lo, hi = self.wx_config.gripper_range
         if closed < 0.5:
             return hi
         if self.scene.grasped(self._obj):

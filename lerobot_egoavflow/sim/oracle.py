@@ -23,7 +23,7 @@ from lerobot_egoavflow.geometry.pose_vector import (
     gripper_pose10_to_transform,
 )
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform
-from lerobot_egoavflow.robots.config import WIDOWX_250S, Z1_D435
+from lerobot_egoavflow.robots.config import Z1_D435
 from lerobot_egoavflow.sim.camera_render import geomgroup_mask, segment_visible
 from lerobot_egoavflow.sim.egoavflow_env import T_TOOL_GRIPPER, ArmIK, EgoAVFlowEnv
 from lerobot_egoavflow.sim.scene import GROUP_Z1, T_MARKER_WORLD, T_WORLD_MARKER
@@ -163,7 +163,7 @@ class ScriptedOracle:
         self.plan_cfg = plan
         self.camera_cfg = camera_plan
         self.library = env.library
-        self._ik = ArmIK(WIDOWX_250S)
+        self._ik = ArmIK(env.wx_config)
         self._z1_ik = ArmIK(Z1_D435)
         self._scratch = mujoco.MjData(env.scene.model)
         self._steps: list[tuple] = []

@@ -1,5 +1,6 @@
-"""The MuJoCo scene: a table with the ChArUco board, the WidowX and the Z1 + D435 from their URDFs,
-task fixtures (static) and task objects (free bodies).
+"""The MuJoCo scene: a table with the ChArUco board, the manipulation arm (the WidowX AI from Trossen's
+MJCF by default, or the WidowX 250 from its URDF) and the Z1 + D435 from its URDF, task fixtures
+(static) and task objects (free bodies).
 
 Frames. MuJoCo's ``world`` has z up with the table top at ``z = 0``. The marker frame is the board's
 (``docs/frames.md``: origin at the board corner, z into the table), so ``T_world_marker`` is a half
@@ -7,7 +8,10 @@ turn about x. Each arm's base is placed at ``T_world_marker @ config.T_marker_ba
 calibration the policy and the sampler use.
 
 Geometry. The URDFs' visual and collision geometry are identical boxes and cylinders; the scene keeps
-one copy (coloured, colliding). Geom groups tell the ray caster what is what (``GROUP_*``). Contacts
+one copy (coloured, colliding). The WidowX AI's MJCF has both kinds: its STL meshes are what cameras
+and lines of sight see (in the arm's group, touching nothing), its capsules and boxes are what
+collides (``GROUP_COLLISION``, left out of every ray cast). Geom groups tell the ray caster what is
+what (``GROUP_*``). Contacts
 (``contype``/``conaffinity`` bits): objects touch the scene, each other and the camera arm but not the
 WidowX, which holds them with a weld instead (see :meth:`SimScene.engage_grasp`); both arms touch
 the scene and each other; no arm touches itself.
@@ -23,7 +27,13 @@ import trimesh
 
 from lerobot_egoavflow.board import BoardSpec
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform, matrix_to_quat_xyzw
-from lerobot_egoavflow.robots.config import WIDOWX_250S, Z1_D435, RobotConfig
+from lerobot_egoavflow.robots.config import (
+    DEFAULT_MANIPULATION_ARM,
+    MANIPULATION_ARMS,
+    Z1_D435,
+    RobotConfig,
+    get_robot_config,
+)
 
 # Geom groups (MuJoCo has six): what the ray caster may include or leave out.
 GROUP_SCENE = 0  # table, board, fixtures
@@ -31,6 +41,7 @@ GROUP_OBJECT = 1  # the task's movable objects
 GROUP_WIDOWX = 2  # the manipulation arm
 GROUP_Z1 = 3  # the camera arm (and the camera body)
 GROUP_HAND = 4  # the simulated human hand (demonstrations only)
+GROUP_COLLISION = 5  # collision-only shapes of an arm whose meshes are its visual geometry (never seen)
 
 # Contact bits.
 _BIT_SCENE, _BIT_OBJECT, _BIT_WIDOWX, _BIT_Z1 = 1, 2, 4, 8
@@ -129,26 +140,46 @@ def _add_geom(body, geom: Geom, group: int, name: str = "") -> None:
     g.contype, g.conaffinity = _CONTACTS[group]
 
 
-def _robot_spec(config: RobotConfig, group: int, scene_cfg: SceneConfig) -> mujoco.MjSpec:
-    """Load a URDF, keep one (coloured, colliding) copy of each primitive, add position servos."""
-    spec = mujoco.MjSpec.from_string(config.urdf_path.read_text())
-    for geom in list(spec.geoms):
-        if geom.contype == 0 and geom.conaffinity == 0:  # the visual copy: keep the collision one
-            colour = np.array(geom.rgba)
-            twin = [
-                g
-                for g in geom.parent.geoms
-                if g is not geom
-                and g.contype != 0
-                and np.allclose(g.pos, geom.pos)
-                and np.allclose(g.size, geom.size)
-            ]
-            for g in twin:
-                g.rgba = colour
-            spec.delete(geom)
+def manipulation_arm(arm: str | RobotConfig) -> RobotConfig:
+    """The config of a manipulation arm by name (one of ``MANIPULATION_ARMS``), or the config given."""
+    if isinstance(arm, RobotConfig):
+        config = arm
+    elif arm not in MANIPULATION_ARMS:
+        raise ValueError(f"unknown manipulation arm {arm!r}; choose one of {list(MANIPULATION_ARMS)}")
+    else:
+        config = get_robot_config(arm)
+    if config.gripper_range is None:
+        raise ValueError(f"robot {config.name!r} has no gripper: it cannot be the manipulation arm")
+    return config
+
+
+def _mjcf_robot_spec(config: RobotConfig, group: int) -> mujoco.MjSpec:
+    """Load a vendor MJCF as it is: meshes seen, primitives colliding; its own servos and couplings go."""
+    path = config.mjcf_path
+    spec = mujoco.MjSpec.from_file(str(path))
+    for mesh in spec.meshes:  # absolute, so that the attached copy finds them from any scene
+        mesh.file = str(path.parent / mesh.file)
+    for element in [*spec.actuators, *spec.equalities, *spec.sensors, *spec.tendons]:
+        spec.delete(element)
+    contype, conaffinity = _CONTACTS[group]
     for geom in spec.geoms:
-        geom.group = group
-        geom.contype, geom.conaffinity = _CONTACTS[group]
+        if geom.contype == 0 and geom.conaffinity == 0:
+            geom.group = group  # visual: what the cameras and the line-of-sight tests see
+        else:
+            geom.group = GROUP_COLLISION
+            geom.contype, geom.conaffinity = contype, conaffinity
+            geom.rgba = np.array([0.9, 0.2, 0.2, 0.4])
+    # The tool frame is an MJCF site; the grasp weld and the env need a body there.
+    site = next((s for s in spec.sites if s.name == config.tool_link), None)
+    if site is None:
+        raise ValueError(f"{path}: no site or body {config.tool_link!r} (config {config.name!r} tool_link)")
+    site.parent.add_body(name=config.tool_link, pos=site.pos, quat=site.quat)
+    return spec
+
+
+def _robot_spec(config: RobotConfig, group: int, scene_cfg: SceneConfig) -> mujoco.MjSpec:
+    """Load a URDF (one coloured, colliding copy of each primitive) or an MJCF; add position servos."""
+    spec = _mjcf_robot_spec(config, group) if config.mjcf is not None else _urdf_robot_spec(config, group)
     for body in spec.bodies:
         body.gravcomp = 1.0  # the real arms' controllers compensate gravity too
     for joint in spec.joints:
@@ -169,6 +200,29 @@ def _robot_spec(config: RobotConfig, group: int, scene_cfg: SceneConfig) -> mujo
         act.set_to_position(kp=scene_cfg.finger_kp, kv=10.0)
         act.ctrlrange = np.array(config.gripper_range)
         act.ctrllimited = 1
+    return spec
+
+
+def _urdf_robot_spec(config: RobotConfig, group: int) -> mujoco.MjSpec:
+    """Load a URDF, keep one (coloured, colliding) copy of each primitive."""
+    spec = mujoco.MjSpec.from_string(config.urdf_path.read_text())
+    for geom in list(spec.geoms):
+        if geom.contype == 0 and geom.conaffinity == 0:  # the visual copy: keep the collision one
+            colour = np.array(geom.rgba)
+            twin = [
+                g
+                for g in geom.parent.geoms
+                if g is not geom
+                and g.contype != 0
+                and np.allclose(g.pos, geom.pos)
+                and np.allclose(g.size, geom.size)
+            ]
+            for g in twin:
+                g.rgba = colour
+            spec.delete(geom)
+    for geom in spec.geoms:
+        geom.group = group
+        geom.contype, geom.conaffinity = _CONTACTS[group]
     return spec
 
 
@@ -274,7 +328,8 @@ class SimScene:
 
     ``robots=False`` leaves both arms out (the human demonstrations); ``hand_bones`` adds the
     mocap bodies of a human hand and forearm (see :mod:`lerobot_egoavflow.sim.human_demos`);
-    ``T_marker_z1_base`` places the camera arm elsewhere than its config's default (a task's).
+    ``T_marker_z1_base`` places the camera arm elsewhere than its config's default (a task's);
+    ``arm`` picks the manipulation arm (``"widowx_ai"`` or ``"wx250s"``), placed at its config's base.
     """
 
     def __init__(
@@ -285,8 +340,10 @@ class SimScene:
         robots: bool = True,
         hand_bones: int = 0,
         T_marker_z1_base: np.ndarray | None = None,
+        arm: str | RobotConfig = DEFAULT_MANIPULATION_ARM,
     ):
         self.config = config or SceneConfig()
+        self.arm_config = wx_config = manipulation_arm(arm)
         cfg = self.config
         spec = mujoco.MjSpec()
         spec.option.timestep = cfg.timestep
@@ -295,7 +352,7 @@ class SimScene:
         world = spec.worldbody
 
         T_marker_base = {
-            WIDOWX_250S.name: WIDOWX_250S.T_marker_base,
+            wx_config.name: wx_config.T_marker_base,
             Z1_D435.name: Z1_D435.T_marker_base if T_marker_z1_base is None else np.asarray(T_marker_z1_base),
         }
         for name, geom in _base_geoms(cfg, T_marker_base[Z1_D435.name]):
@@ -320,7 +377,7 @@ class SimScene:
         self.has_robots = robots
         self.T_world_base: dict[str, np.ndarray] = {}
         if robots:
-            for config, prefix in ((WIDOWX_250S, WIDOWX_PREFIX), (Z1_D435, Z1_PREFIX)):
+            for config, prefix in ((wx_config, WIDOWX_PREFIX), (Z1_D435, Z1_PREFIX)):
                 group = GROUP_WIDOWX if prefix == WIDOWX_PREFIX else GROUP_Z1
                 T_world_base = T_WORLD_MARKER @ T_marker_base[config.name]
                 if T_world_base[2, 2] < 0.999:
@@ -331,7 +388,7 @@ class SimScene:
                 self.T_world_base[config.name] = T_world_base
                 frame = world.add_frame(pos=T_world_base[:3, 3], quat=_quat_wxyz(T_world_base[:3, :3]))
                 spec.attach(_robot_spec(config, group, cfg), prefix=prefix, frame=frame)
-            tool = WIDOWX_PREFIX + WIDOWX_250S.tool_link
+            tool = WIDOWX_PREFIX + wx_config.tool_link
             for obj in objects:
                 eq = spec.add_equality(name=f"grasp/{obj.name}")
                 eq.type = mujoco.mjtEq.mjEQ_WELD
@@ -362,7 +419,7 @@ class SimScene:
         self.z1: ArmHandle | None = None
         self.grasp_eq: dict[str, int] = {}
         if robots:
-            self.wx = ArmHandle(m, WIDOWX_250S, WIDOWX_PREFIX, self.T_world_base[WIDOWX_250S.name])
+            self.wx = ArmHandle(m, wx_config, WIDOWX_PREFIX, self.T_world_base[wx_config.name])
             self.z1 = ArmHandle(m, Z1_D435, Z1_PREFIX, self.T_world_base[Z1_D435.name])
             self.grasp_eq = {name: m.equality(f"grasp/{name}").id for name in self.objects}
         self.hand_mocap = np.array(

@@ -22,10 +22,10 @@ import numpy as np
 
 from lerobot_egoavflow.geometry.camera import D435_COLOR
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform
-from lerobot_egoavflow.robots.config import WIDOWX_250S, Z1_D435
+from lerobot_egoavflow.robots.config import DEFAULT_MANIPULATION_ARM, Z1_D435
 from lerobot_egoavflow.robots.kinematics import RobotKinematics
 from lerobot_egoavflow.sim.camera_render import geomgroup_mask, segment_visible
-from lerobot_egoavflow.sim.scene import GROUP_Z1, SimScene
+from lerobot_egoavflow.sim.scene import GROUP_Z1, SimScene, manipulation_arm
 from lerobot_egoavflow.sim.tasks import Task, tool_pose_for_grasp
 
 _DOWN_WORLD = np.array([0.0, 0.0, -1.0])
@@ -108,14 +108,16 @@ def _z1_touches_anything(scene: SimScene, data: mujoco.MjData) -> bool:
 _CACHE_VERSION = "3"  # bump when the library's construction changes
 
 
-def _cache_path(task_name: str, cfg: ViewpointConfig) -> Path | None:
+def _cache_path(task_name: str, cfg: ViewpointConfig, arm: str) -> Path | None:
     """Where a computed library is kept between processes (``EGOAVFLOW_SIM_CACHE=0`` turns it off).
 
-    The key hashes everything the library depends on: the task's geometry, the config, both URDFs.
+    The key hashes everything the library depends on: the task's geometry, the config, both arms'
+    configs and model files.
     """
     if os.environ.get("EGOAVFLOW_SIM_CACHE", "1") == "0":
         return None
     task = Task(task_name)
+    wx_config = manipulation_arm(arm)
     h = hashlib.sha256()
     for part in (
         _CACHE_VERSION,
@@ -125,11 +127,12 @@ def _cache_path(task_name: str, cfg: ViewpointConfig) -> Path | None:
         repr(task.object),
         repr(Z1_D435),
         repr(task.T_marker_z1_base.round(9).tolist()),
-        repr(WIDOWX_250S),
+        repr(wx_config),
     ):
         h.update(part.encode())
-    for config in (Z1_D435, WIDOWX_250S):
-        h.update(config.urdf_path.read_bytes())
+    for config in (Z1_D435, wx_config):
+        for path in config.model_files():
+            h.update(path.read_bytes())
     root = Path(
         os.environ.get("EGOAVFLOW_SIM_CACHE_DIR", Path.home() / ".cache" / "lerobot-egoavflow" / "sim")
     )
@@ -137,9 +140,12 @@ def _cache_path(task_name: str, cfg: ViewpointConfig) -> Path | None:
 
 
 @functools.lru_cache(maxsize=8)
-def viewpoint_library(task_name: str, cfg: ViewpointConfig = ViewpointConfig()) -> ViewpointLibrary:
-    """The task's library: computed once per task and kept on disk (see :func:`_cache_path`)."""
-    path = _cache_path(task_name, cfg)
+def viewpoint_library(
+    task_name: str, cfg: ViewpointConfig = ViewpointConfig(), arm: str = DEFAULT_MANIPULATION_ARM
+) -> ViewpointLibrary:
+    """The task's library with ``arm`` as the manipulation arm: computed once per task and arm and
+    kept on disk (see :func:`_cache_path`)."""
+    path = _cache_path(task_name, cfg, arm)
     if path is not None and path.is_file():
         try:
             with np.load(path) as f:
@@ -148,7 +154,7 @@ def viewpoint_library(task_name: str, cfg: ViewpointConfig = ViewpointConfig()) 
                 )
         except (OSError, KeyError, ValueError):
             pass  # a damaged cache file is rebuilt below
-    lib = build_viewpoint_library(task_name, cfg)
+    lib = build_viewpoint_library(task_name, cfg, arm)
     if path is not None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -160,7 +166,9 @@ def viewpoint_library(task_name: str, cfg: ViewpointConfig = ViewpointConfig()) 
     return lib
 
 
-def build_viewpoint_library(task_name: str, cfg: ViewpointConfig = ViewpointConfig()) -> ViewpointLibrary:
+def build_viewpoint_library(
+    task_name: str, cfg: ViewpointConfig = ViewpointConfig(), arm: str = DEFAULT_MANIPULATION_ARM
+) -> ViewpointLibrary:
     """Compute the task's library (deterministic).
 
     Views come from random joint configurations (forward kinematics, so each is exactly reachable:
@@ -170,7 +178,8 @@ def build_viewpoint_library(task_name: str, cfg: ViewpointConfig = ViewpointConf
     the WidowX at home; then thinned to a spread of positions and viewing directions.
     """
     task = Task(task_name)
-    scene = SimScene(task.fixtures, (task.object.model,), T_marker_z1_base=task.T_marker_z1_base)
+    scene = SimScene(task.fixtures, (task.object.model,), T_marker_z1_base=task.T_marker_z1_base, arm=arm)
+    wx_config = scene.arm_config
     kin = RobotKinematics(Z1_D435)
     rng = np.random.default_rng(cfg.seed)
     targets = task_targets(task, cfg.n_carry_targets)
@@ -192,7 +201,7 @@ def build_viewpoint_library(task_name: str, cfg: ViewpointConfig = ViewpointConf
 
     data = mujoco.MjData(scene.model)
     scene_data, scene.data = scene.data, data
-    scene.set_arm_qpos(scene.wx, WIDOWX_250S.home, WIDOWX_250S.gripper_range[1])
+    scene.set_arm_qpos(scene.wx, wx_config.home, wx_config.gripper_range[1])
     good = []
     for i in range(len(q)):
         scene.set_arm_qpos(scene.z1, q[i])
@@ -220,7 +229,8 @@ def _pick_start_view(
     rng = np.random.default_rng(1234)
     data = mujoco.MjData(scene.model)
     mask = geomgroup_mask(exclude=(GROUP_Z1,))
-    wx_kin = RobotKinematics(WIDOWX_250S)
+    wx_config = scene.arm_config
+    wx_kin = RobotKinematics(wx_config)
     all_seen = np.zeros(len(q_vz))
     seen = np.zeros(len(q_vz))
     name = task.object.model.name
@@ -230,14 +240,12 @@ def _pick_start_view(
     for _ in range(n_starts):
         T_obj = task.sample_start(rng)
         T_tool = tool_pose_for_grasp(T_obj, task.object, task.start_slot.yaw)
-        q_grasp = wx_kin.inverse(invert_transform(scene.wx.T_world_base) @ T_tool, WIDOWX_250S.home[None]).q[
-            0
-        ]
+        q_grasp = wx_kin.inverse(invert_transform(scene.wx.T_world_base) @ T_tool, wx_config.home[None]).q[0]
         points = task.points_world(T_obj)[:k]
         p_cam = np.einsum("vij,nj->vni", T_cam_world[:, :3, :3], points) + T_cam_world[:, None, :3, 3]
         in_view = D435_COLOR.sees(p_cam, 8.0)  # (V, K)
-        for q_wx in (WIDOWX_250S.home, q_grasp):
-            scene.set_arm_qpos(scene.wx, q_wx, WIDOWX_250S.gripper_range[1])
+        for q_wx in (wx_config.home, q_grasp):
+            scene.set_arm_qpos(scene.wx, q_wx, wx_config.gripper_range[1])
             scene.set_object_pose(name, T_obj)
             mujoco.mj_kinematics(scene.model, data)
             for v in np.flatnonzero(in_view.any(axis=1)):
