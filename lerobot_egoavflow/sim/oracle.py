@@ -28,6 +28,7 @@ from lerobot_egoavflow.sim.camera_render import geomgroup_mask, segment_visible
 from lerobot_egoavflow.sim.egoavflow_env import T_TOOL_GRIPPER, ArmIK, EgoAVFlowEnv
 from lerobot_egoavflow.sim.scene import GROUP_Z1, T_MARKER_WORLD, T_WORLD_MARKER
 from lerobot_egoavflow.sim.tasks import FixtureSlot, Task, tool_pose_for_grasp, yaw_matrix, yaw_of
+from lerobot_egoavflow.sim.viewpoints import z1_touches_anything
 
 
 @dataclass(frozen=True)
@@ -308,7 +309,8 @@ class ScriptedOracle:
 
         The env solves each camera target from the previous joint targets and clips the motion to
         the speed limits; another IK branch for the same camera pose moves the Z1's own links, which
-        can then block the view. The check includes every geom.
+        can then block the view. The check includes every geom. A step where the Z1 would touch the
+        WidowX (the WidowX AI's upper arm leans back towards it), the scene or the object sees nothing.
         """
         env, sc, lib = self.env, self.env.scene, self.library
         d = self._scratch
@@ -324,7 +326,9 @@ class ScriptedOracle:
             d.qpos[env.wx.qpos_adr] = q_wx
             d.qpos[env.z1.qpos_adr] = q
             sc.set_object_pose(env._obj, T_obj, d)
-            mujoco.mj_kinematics(sc.model, d)
+            mujoco.mj_forward(sc.model, d)
+            if z1_touches_anything(sc, d):
+                continue
             vis = env.visibility(env.task_spec.points_world(T_obj), env.T_world_cam(d), d)
             out[t] = vis[:k].mean(), vis[k:].mean()
         return out

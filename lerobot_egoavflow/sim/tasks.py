@@ -47,7 +47,12 @@ _SITES = {"left": (-0.22, -0.2), "right": (0.38, -0.2)}
 _WOOD = (0.55, 0.38, 0.24, 1.0)
 _PANEL = (0.85, 0.83, 0.78, 1.0)
 _CRATE = (0.25, 0.45, 0.35, 1.0)
-_GRIPPER_HALF_HEIGHT = 0.0175  # half height of the WidowX gripper body below/above the tool point
+# Half height of the gripper body below / above the tool point: the larger of the two arms' (the
+# WidowX AI's carriage housing is 62 mm high, the WidowX 250's gripper 35 mm).
+_GRIPPER_HALF_HEIGHT = 0.031
+# Inner half width of crates and drawers across the approach: the WidowX AI's carriage housing is
+# 188 mm wide (the WidowX 250's finger bar 100 mm), so it enters with 16 mm to spare on each side.
+_FIXTURE_INNER_HALF_WIDTH = 0.11
 _FLOOR = 0.01  # thickness of crate / drawer floors
 
 
@@ -142,7 +147,7 @@ def shelf(site: str, obj: TaskObject, name: str, clearance: float = 0.06) -> tup
 def crate(site: str, obj: TaskObject, name: str) -> tuple[Fixture, FixtureSlot]:
     """A crate whose far and side rims stand 4 cm above the object; a low lip faces the WidowX."""
     xy, yaw = _site_pose(site)
-    ix, iy, t = 0.075, 0.085, 0.01
+    ix, iy, t = 0.075, _FIXTURE_INNER_HALF_WIDTH, 0.01
     rim = obj.height + _FLOOR + 0.04
     lip = max(0.0, _FLOOR + obj.grasp_height - _GRIPPER_HALF_HEIGHT - 0.01)
     geoms = [
@@ -163,7 +168,7 @@ def drawer(site: str, obj: TaskObject, name: str) -> tuple[Fixture, FixtureSlot]
     """An open drawer pulled out of a cabinet: the cabinet front hides the far side, the drawer's sides
     the rest of the object's points from level views."""
     xy, yaw = _site_pose(site)
-    ix, iy, t = 0.075, 0.09, 0.01
+    ix, iy, t = 0.075, _FIXTURE_INNER_HALF_WIDTH, 0.01
     # The sides stand 2 cm above the two lowest query points, hiding at least half of them from level
     # views; the cabinet stands higher still.
     side = np.sort(obj.points[:, 2])[1] + _FLOOR + 0.02

@@ -95,7 +95,8 @@ def _thin(features_vf: np.ndarray, k: int) -> np.ndarray:
     return np.asarray(chosen)
 
 
-def _z1_touches_anything(scene: SimScene, data: mujoco.MjData) -> bool:
+def z1_touches_anything(scene: SimScene, data: mujoco.MjData) -> bool:
+    """Whether the Z1 penetrates anything but itself in ``data``'s contacts (after ``mj_forward``)."""
     m = scene.model
     z1_bodies = set(scene.z1.bodies.tolist())
     for c in data.contact[: data.ncon]:
@@ -206,7 +207,7 @@ def build_viewpoint_library(
     for i in range(len(q)):
         scene.set_arm_qpos(scene.z1, q[i])
         mujoco.mj_forward(scene.model, data)
-        if not _z1_touches_anything(scene, data):
+        if not z1_touches_anything(scene, data):
             good.append(i)
     scene.data = scene_data
     good = np.asarray(good, dtype=int)
