@@ -311,10 +311,12 @@ def test_sight_categories_name_the_blocking_geoms_group():
 def test_object_sight_agrees_with_the_flow_indicator_and_mj_ray(env):
     """Visible exactly where the env's indicator says so; a hidden point's category is the group of
     the geom one mj_ray per point hits first; an object moved behind the shelf is hidden by the scene."""
+    from lerobot_egoavflow.sim.camera_render import geomgroup_mask
     from lerobot_egoavflow.sim.egoavflow_env import SIGHT_CATEGORIES
     from lerobot_egoavflow.sim.scene import GROUP_OBJECT, GROUP_SCENE, GROUP_WIDOWX, GROUP_Z1
 
     name_of_group = {GROUP_SCENE: "scene", GROUP_OBJECT: "object", GROUP_WIDOWX: "widowx", GROUP_Z1: "z1"}
+    seen = geomgroup_mask()  # every group a camera sees (collision-only shapes are not among them)
     k = env.task_spec.n_object_points
     model, data = env.scene.model, env.scene.data
 
@@ -330,7 +332,7 @@ def test_object_sight_agrees_with_the_flow_indicator_and_mj_ray(env):
             geomid = np.zeros(1, dtype=np.int32)
             vec = p - T_world_cam[:3, 3]
             d = mujoco.mj_ray(
-                model, data, T_world_cam[:3, 3], vec, None, 1, env.z1.camera_housing_body, geomid
+                model, data, T_world_cam[:3, 3], vec, seen, 1, env.z1.camera_housing_body, geomid
             )
             clear = d < 0 or d >= 1.0 - 0.01 / np.linalg.norm(vec)
             names.append("visible" if clear else name_of_group[int(model.geom_group[geomid[0]])])
@@ -354,10 +356,13 @@ def test_object_sight_agrees_with_the_flow_indicator_and_mj_ray(env):
     off_ray = [
         np.linalg.norm(np.cross(data.geom_xpos[g] - cam, ray)) / np.linalg.norm(ray) for g in scene_geoms
     ]
-    nearest = scene_geoms[int(np.argmin(off_ray))]
-    T_world_obj[:3, 3] = cam + 1.6 * (data.geom_xpos[nearest] - cam)
-    env.scene.set_object_pose(env._obj, T_world_obj)
-    env.scene.forward()
+    # The scene geom nearest the line of sight that keeps the pushed object inside the image.
+    for g in np.asarray(scene_geoms)[np.argsort(off_ray)]:
+        T_world_obj[:3, 3] = cam + 1.6 * (data.geom_xpos[g] - cam)
+        env.scene.set_object_pose(env._obj, T_world_obj)
+        env.scene.forward()
+        if "outside_image" not in by_ray():
+            break
     assert [SIGHT_CATEGORIES[i] for i in env.object_sight()] == ["scene"] * k == by_ray()
     np.testing.assert_array_equal(env.perfect_flow_observation()[:, 3], 1.0)
 
