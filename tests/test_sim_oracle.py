@@ -53,9 +53,9 @@ def test_best_fixed_camera_loses_sight_where_the_oracle_camera_does_not():
     assert any(r.failure == "out_of_view" for r in results)
     # The same gripper plan is executed: the failure is visibility, not manipulation.
     assert all(r.failure in ("out_of_view", "none") for r in results)
-    # Seeds 1000 and 1002 lose the object behind the shelf with it inside the image (the paper's
-    # "drifts out of FoV" wording counts them as successes); 1001 also leaves the image.
-    assert [r.success_in_image for r in results] == [True, False, True]
+    # With the WidowX AI every seed loses the object behind the shelf with it inside the image (the
+    # paper's "drifts out of FoV" wording counts them as successes).
+    assert [r.success_in_image for r in results] == [True, True, True]
 
 
 def test_failure_categories_follow_the_paper():
