@@ -199,6 +199,22 @@ def test_env_config_features_are_the_dataset_contract():
         EgoAVFlowEnvConfig(task="laundry")
 
 
+def test_the_arm_is_the_widowx_ai_unless_the_config_picks_the_wx250s(env):
+    assert env.arm == "widowx_ai" and env.wx.config.mjcf is not None
+    assert EgoAVFlowEnvConfig(task="spray").gym_kwargs["arm"] == "widowx_ai"
+    assert EgoAVFlowEnvConfig(task="spray", arm="wx250s").gym_kwargs["arm"] == "wx250s"
+    with pytest.raises(ValueError, match=r"--env\.arm must be one of \['widowx_ai', 'wx250s'\]"):
+        EgoAVFlowEnvConfig(task="spray", arm="ur5")
+    old = EgoAVFlowEnv("spray", episode_length=2, pixels=False, arm="wx250s", **SMALL)
+    try:
+        assert old.wx.config.name == "wx250s" and old.library is not env.library
+        obs, _ = old.reset(seed=0)
+        _, _, _, _, info = old.step(hold_action(old))
+        assert not info["gripper_unreachable"] and old.observation_space.contains(obs)
+    finally:
+        old.close()
+
+
 def test_lerobot_builds_the_env_by_type_and_its_observations_map_to_dataset_keys():
     cfg = EnvConfig.get_choice_class("egoavflow")(
         task="spray",
@@ -252,7 +268,7 @@ def test_arm_starts_at_the_reachable_pose_given_as_start_pose(env):
     """``wx_start_pose``: a pose the WidowX can reach (posed here by forward kinematics from known
     joints) is where every episode starts; an unreachable one gives the nearest reachable start."""
     sc = env.scene
-    q_known = np.array([0.3, -0.3, 0.4, 0.2, 0.6, -0.2])
+    q_known = env.wx_config.home + np.array([0.3, 0.2, -0.2, 0.2, 0.4, -0.2])
     sc.set_arm_qpos(env.wx, q_known, 0.03)
     mujoco.mj_kinematics(sc.model, sc.data)
     T_marker_gripper = T_MARKER_WORLD @ sc.body_pose(env.wx.tool_body) @ T_TOOL_GRIPPER
@@ -295,10 +311,12 @@ def test_sight_categories_name_the_blocking_geoms_group():
 def test_object_sight_agrees_with_the_flow_indicator_and_mj_ray(env):
     """Visible exactly where the env's indicator says so; a hidden point's category is the group of
     the geom one mj_ray per point hits first; an object moved behind the shelf is hidden by the scene."""
+    from lerobot_egoavflow.sim.camera_render import geomgroup_mask
     from lerobot_egoavflow.sim.egoavflow_env import SIGHT_CATEGORIES
     from lerobot_egoavflow.sim.scene import GROUP_OBJECT, GROUP_SCENE, GROUP_WIDOWX, GROUP_Z1
 
     name_of_group = {GROUP_SCENE: "scene", GROUP_OBJECT: "object", GROUP_WIDOWX: "widowx", GROUP_Z1: "z1"}
+    seen = geomgroup_mask()  # every group a camera sees (collision-only shapes are not among them)
     k = env.task_spec.n_object_points
     model, data = env.scene.model, env.scene.data
 
@@ -314,7 +332,7 @@ def test_object_sight_agrees_with_the_flow_indicator_and_mj_ray(env):
             geomid = np.zeros(1, dtype=np.int32)
             vec = p - T_world_cam[:3, 3]
             d = mujoco.mj_ray(
-                model, data, T_world_cam[:3, 3], vec, None, 1, env.z1.camera_housing_body, geomid
+                model, data, T_world_cam[:3, 3], vec, seen, 1, env.z1.camera_housing_body, geomid
             )
             clear = d < 0 or d >= 1.0 - 0.01 / np.linalg.norm(vec)
             names.append("visible" if clear else name_of_group[int(model.geom_group[geomid[0]])])
@@ -338,10 +356,13 @@ def test_object_sight_agrees_with_the_flow_indicator_and_mj_ray(env):
     off_ray = [
         np.linalg.norm(np.cross(data.geom_xpos[g] - cam, ray)) / np.linalg.norm(ray) for g in scene_geoms
     ]
-    nearest = scene_geoms[int(np.argmin(off_ray))]
-    T_world_obj[:3, 3] = cam + 1.6 * (data.geom_xpos[nearest] - cam)
-    env.scene.set_object_pose(env._obj, T_world_obj)
-    env.scene.forward()
+    # The scene geom nearest the line of sight that keeps the pushed object inside the image.
+    for g in np.asarray(scene_geoms)[np.argsort(off_ray)]:
+        T_world_obj[:3, 3] = cam + 1.6 * (data.geom_xpos[g] - cam)
+        env.scene.set_object_pose(env._obj, T_world_obj)
+        env.scene.forward()
+        if "outside_image" not in by_ray():
+            break
     assert [SIGHT_CATEGORIES[i] for i in env.object_sight()] == ["scene"] * k == by_ray()
     np.testing.assert_array_equal(env.perfect_flow_observation()[:, 3], 1.0)
 
