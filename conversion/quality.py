@@ -142,8 +142,8 @@ class PlausibilityConfig:
     # Tracks whose grey level changes (frame to frame, median) this many times less when read at
     # another common resolution were computed at that resolution; the floor (grey levels) keeps
     # sensor noise on a still, textureless scene from deciding.
-    # 5: tracks of a 640x480 video read at 256x256 change 5-16x more than read right; simulated head-camera
-    # demonstrations with correct tracks reach 3.4x against an alternative that happens to fall on plain areas.
+    # 5: tracks of a 640x480 video read at 256x256 change 5-16x more than read right; simulated
+    # head-camera demonstrations with correct tracks reach 3.4x (an alternative falling on plain areas).
     track_photometric_ratio: float = 5.0
     track_photometric_floor: float = 1.0
     track_min_samples: int = 20  # visible point pairs needed for that comparison

@@ -1,5 +1,10 @@
 """Shared fixtures."""
 
+import os
+
+# MuJoCo's OpenGL renderer (the rig's simulated D435) headless: chosen when mujoco is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import pytest
 import torch
 

@@ -83,8 +83,6 @@ def test_rig_drives_both_arms_and_holds_both_on_a_refusal(simulator, tmp_path, m
         widowx=WidowXAIConfig(ip_address="127.0.0.1", blocking=True, goal_time_s=0.25),
         z1=Z1Config(backend="mujoco"),
         cameras={"d435": MujocoCameraConfig(width=160, height=120)},
-        # The clearance check's WidowX geometry: the WidowX 250 model stands in for the WidowX AI's.
-        widowx_model="wx250s",
     )
     rig = EgoAVFlowRig(cfg)
     rig.connect()

@@ -112,11 +112,10 @@ def test_no_controller_gives_a_clear_error(tmp_path):
 
 def test_workspace_box_needs_a_kinematic_model_and_guards_with_it(tmp_path):
     with pytest.raises(ValueError, match="workspace box needs kinematic_model"):
-        WidowXAIConfig(workspace_min=(0, 0, 0), workspace_max=(1, 1, 1))
-    # The WidowX 250 model stands in for the WidowX AI's here: the box is checked on its FK.
+        WidowXAIConfig(workspace_min=(0, 0, 0), workspace_max=(1, 1, 1), kinematic_model=None)
+    # The box is checked on the WidowX AI model's FK (its tool point at home is above z = -0.5).
     cfg = WidowXAIConfig(
         calibration_dir=tmp_path,
-        kinematic_model="wx250s",
         workspace_min=(-1, -1, -1),
         workspace_max=(1, 1, -0.5),
     )

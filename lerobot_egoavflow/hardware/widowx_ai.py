@@ -47,7 +47,7 @@ class WidowXAIConfig(RobotConfig):
     dry_run: bool = False
     # Kinematic model (a `lerobot_egoavflow.robots` name) for the workspace box; None: joint
     # limits and the step cap only, from the limits the controller reports.
-    kinematic_model: str | None = None
+    kinematic_model: str | None = "widowx_ai"
     # Largest joint change per command, rad; None: the controller's velocity limit x goal_time_s.
     max_step_rad: float | None = None
     # Box the tool point must stay in, marker frame, m (needs `kinematic_model`).
