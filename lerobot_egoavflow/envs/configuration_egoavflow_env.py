@@ -85,12 +85,17 @@ class EgoAVFlowEnvConfig(EnvConfig):
     # Marker-frame gripper pose (10-D) the WidowX starts nearest to; None: its home configuration.
     # egoavflow-benchmark passes a typical first hand pose of the training demonstrations.
     wx_start_pose: list[float] | None = None
+    # Where observation.flow comes from: "truth" (the simulator's query points and true visibility) or
+    # "live" (tracked in the rendered colour stream and unprojected with the rendered depth, as on a rig).
+    perception: str = "truth"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
         if self.task not in TASK_NAMES:
             raise ValueError(f"--env.task must be one of {list(TASK_NAMES)}, got {self.task!r}")
+        if self.perception not in ("truth", "live"):
+            raise ValueError(f"--env.perception must be 'truth' or 'live', got {self.perception!r}")
         if not 0.0 <= self.min_visible_fraction <= 1.0:
             raise ValueError(f"--env.min_visible_fraction must be in [0, 1], got {self.min_visible_fraction}")
         n_points = Task(self.task).n_points
@@ -134,6 +139,7 @@ class EgoAVFlowEnvConfig(EnvConfig):
             "pixels": self.pixels,
             "min_visible_fraction": self.min_visible_fraction,
             "wx_start_pose": self.wx_start_pose,
+            "perception": self.perception,
         }
 
     def get_env_processors(self):

@@ -17,6 +17,7 @@ import numpy as np
 from lerobot_egoavflow.board import BoardSpec, draw_board
 from lerobot_egoavflow.geometry.camera import D435_COLOR, PinholeCamera
 from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
+from lerobot_egoavflow.sim.scene import GROUP_OBJECT
 
 ALL_GROUPS = (1, 1, 1, 1, 1, 1)
 _CUTOFF = 1e3  # metres; every geom of the scene is nearer
@@ -91,6 +92,10 @@ class ShadingConfig:
     ambient: float = 0.45  # share of light that reaches every surface
     background_rgb: tuple[int, int, int] = (186, 196, 206)  # colour of rays that hit nothing
     table_grain: float = 0.025  # amplitude of the table's wood-like stripes (0 = plain)
+    # Contrast of a printed-pattern texture on the movable objects (0 = plain colour). Real objects carry
+    # labels and print a tracker locks on to; a plain-coloured box has no texture inside its faces.
+    object_texture: float = 0.0
+    object_texture_cell_m: float = 0.012  # cell size of that pattern, metres, in each geom's own frame
 
 
 class RayCastCamera:
@@ -146,6 +151,21 @@ class RayCastCamera:
         )
         return vec
 
+    def _object_texture(self, data: mujoco.MjData, gid: np.ndarray, p_world: np.ndarray) -> np.ndarray:
+        """Brightness factor per hit: a 3D checker pattern fixed in each object geom's frame."""
+        factor = np.ones(len(gid))
+        on_object = self.model.geom_group[gid] == GROUP_OBJECT
+        if not np.any(on_object):
+            return factor
+        g = gid[on_object]
+        R = data.geom_xmat[g].reshape(-1, 3, 3)
+        p_geom = np.einsum("pji,pj->pi", R, p_world[on_object] - data.geom_xpos[g])
+        cells = np.floor(p_geom / self.shading.object_texture_cell_m).astype(np.int64)
+        # Two interleaved checkers (one of double size) so that no two neighbouring windows look alike.
+        parity = (cells.sum(axis=1) % 2) + 0.5 * ((cells // 2).sum(axis=1) % 2)
+        factor[on_object] = 1.0 + self.shading.object_texture * (parity / 1.5 - 0.5) * 2.0
+        return factor
+
     def cast(
         self, data: mujoco.MjData, T_world_cam: np.ndarray, body_exclude: int = -1
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -177,6 +197,8 @@ class RayCastCamera:
             if np.any(on_table):
                 p = T_world_cam[:3, 3] + ray[on_table] * dist[on_table, None]
                 light[on_table] *= 1.0 + sh.table_grain * np.sin(p[:, 0] * 60.0 + 2.0 * np.sin(p[:, 1] * 9.0))
+        if sh.object_texture > 0:
+            light *= self._object_texture(data, gid, T_world_cam[:3, 3] + ray * dist[:, None])
         rgb = np.empty((h * w, 3), dtype=np.uint8)
         rgb[:] = sh.background_rgb
         rgb[hit] = np.clip(self._rgb255[gid] * light[:, None], 0, 255).astype(np.uint8)

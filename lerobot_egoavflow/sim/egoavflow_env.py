@@ -59,10 +59,12 @@ from lerobot_egoavflow.geometry.pose_vector import (
     gripper_pose10_to_transform,
 )
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform, transform_points
+from lerobot_egoavflow.perception.live_flow import LiveFlow
 from lerobot_egoavflow.robots.config import WIDOWX_250S, Z1_D435
 from lerobot_egoavflow.robots.kinematics import IKConfig, RobotKinematics
 from lerobot_egoavflow.sim.camera_render import (
     RayCastCamera,
+    ShadingConfig,
     points_in_view,
     segment_blockers,
 )
@@ -184,6 +186,7 @@ class EgoAVFlowEnv(gym.Env):
         pixels: bool = True,
         min_visible_fraction: float | None = None,
         wx_start_pose: Sequence[float] | None = None,
+        perception: str = "truth",
     ):
         if task not in TASK_NAMES:
             raise ValueError(f"EgoAVFlowEnv: unknown task {task!r}; choose one of {list(TASK_NAMES)}")
@@ -226,7 +229,13 @@ class EgoAVFlowEnv(gym.Env):
         )
         self.use_pixels = pixels
         self.use_depth = depth
-        self._ego = RayCastCamera(self.scene.model, self.camera, **common)
+        if perception not in ("truth", "live"):
+            raise ValueError(f"EgoAVFlowEnv: perception must be 'truth' or 'live', got {perception!r}")
+        self.perception = perception
+        self._live: LiveFlow | None = None
+        # Live perception tracks points in the colour image: the objects carry a printed texture there.
+        ego_shading = ShadingConfig(object_texture=0.6) if perception == "live" else None
+        self._ego = RayCastCamera(self.scene.model, self.camera, shading=ego_shading, **common)
         self._ego_render = RayCastCamera(self.scene.model, self._render_camera, **common)
         self._overview = RayCastCamera(self.scene.model, self._render_camera, **common)
         self.T_world_overview = look_at_world(np.array([0.08, -0.95, 0.75]), np.array([0.08, -0.12, 0.05]))
@@ -301,6 +310,8 @@ class EgoAVFlowEnv(gym.Env):
         mujoco.mj_kinematics(sc.model, sc.data)
         self._T_obj_start = sc.object_pose(self._obj)
         self._held_points = self.task_spec.points_world(self._T_obj_start)
+        if self.perception == "live":  # the annotation: where the query points are when tracking starts
+            self._live = LiveFlow(self.camera, transform_points(T_MARKER_WORLD, self._held_points))
         obs = self._observation()
         return obs, self._info(obs_visible=self._last_visible)
 
@@ -475,6 +486,11 @@ class EgoAVFlowEnv(gym.Env):
         flow = np.concatenate(
             [transform_points(T_MARKER_WORLD, held), visible[:, None].astype(np.float64)], axis=1
         )
+        rgb = depth = None
+        if self.use_pixels or self.use_depth or self._live is not None:
+            rgb, depth, _ = self._ego.render(sc.data, T_world_cam, self.z1.camera_housing_body)
+        if self._live is not None:
+            flow = self._live.step(rgb, depth, T_MARKER_WORLD @ T_world_cam)
         obs = {
             "agent_pos": _box(
                 gripper_pose10_from_transform(
@@ -486,7 +502,6 @@ class EgoAVFlowEnv(gym.Env):
             "camera_pose": _box(camera_pose9_from_transform(T_MARKER_WORLD @ T_world_cam), 2.0),
         }
         if self.use_pixels or self.use_depth:
-            rgb, depth, _ = self._ego.render(sc.data, T_world_cam, self.z1.camera_housing_body)
             if self.use_pixels:
                 obs["pixels"] = {"ego": rgb}
             if self.use_depth:

@@ -1,0 +1,146 @@
+"""The live 3D flow ``F_t`` (paper section III-A) from the colour and depth stream and the camera's pose.
+
+Every tick, for each query point:
+
+1. its last 3D position (marker frame) is projected into the live camera: a predicted pixel and depth;
+2. the last image it was seen in (its template) is warped into the live view with the live depth and
+   the two camera poses (:func:`warp_to_view`), so the camera's own motion, known on a rig from the Z1's
+   kinematics and the hand-eye calibration, is taken out; Lucas-Kanade then tracks the point from the
+   warped template to the live image from the predicted pixel, which leaves it only the scene's motion,
+   with a forward-backward check (:func:`~lerobot_egoavflow.perception.tracker.track_points`);
+3. the depth at the found pixel is read as the converter reads it (a robust window median,
+   :func:`~lerobot_egoavflow.flow3d.robust_depth_at`) and unprojected into the marker frame;
+4. depth consistency (the public EgoAVFlow code's rule): a reading more than ``max_depth_jump_m`` (10 cm)
+   from the predicted depth is another surface, so the point is occluded;
+5. the last-valid rule of the converter (:func:`~lerobot_egoavflow.flow3d.hold_last_valid`): an unseen
+   point keeps its last observed position in the marker frame, with indicator 0.
+
+A point that has no image of its own yet (occluded when tracking started) is found by depth alone: it
+counts as seen when the live depth at its predicted pixel is its predicted depth within
+``same_surface_m``; its image there becomes its template. Unlike the converter, which sees the whole
+episode, a live point is never back-filled from the future: before its first observation it sits at
+its initial position with indicator 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from lerobot_egoavflow.flow3d import DEFAULT_DEPTH_WINDOW, hold_last_valid, robust_depth_at
+from lerobot_egoavflow.geometry.camera import PinholeCamera
+from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
+
+from .tracker import LKConfig, to_gray, track_points
+
+
+@dataclass(frozen=True)
+class LiveFlowConfig:
+    lk: LKConfig = field(default_factory=LKConfig)  # the Lucas-Kanade tracker's settings
+    max_depth_jump_m: float = 0.10  # measured vs predicted depth beyond this: occluded (public code: 10 cm)
+    same_surface_m: float = 0.02  # a point without a template is seen when depth matches within this
+    depth_window: int = DEFAULT_DEPTH_WINDOW  # robust depth window, pixels (as the converter)
+    margin_px: float = 3.0  # a point this close to the border counts as outside the image
+
+
+def warp_to_view(
+    template_gray: np.ndarray,
+    T_marker_template: np.ndarray,
+    depth_m: np.ndarray,
+    T_marker_cam: np.ndarray,
+    camera: PinholeCamera,
+) -> np.ndarray:
+    """The template image as the live camera would see it: each live pixel's 3D point (live depth) looked
+    up in the template view (inverse warping); pixels without depth are black."""
+    h, w = depth_m.shape
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    p_live = camera.unproject(np.stack([uu, vv], axis=-1), depth_m)
+    T_template_cam = invert_transform(T_marker_template) @ T_marker_cam
+    uv, z = camera.project(transform_points(T_template_cam, p_live))
+    missing = ~(np.asarray(depth_m) > 0) | ~(z > 0)
+    map_xy = np.where(missing[..., None], -1.0, uv).astype(np.float32)
+    return cv2.remap(template_gray, map_xy[..., 0], map_xy[..., 1], cv2.INTER_LINEAR, borderValue=0)
+
+
+class LiveFlow:
+    """Stateful tracker of ``N`` query points producing the dataset's ``observation.flow`` (N, 4)."""
+
+    def __init__(
+        self, camera: PinholeCamera, points_marker_n3: np.ndarray, config: LiveFlowConfig | None = None
+    ):
+        """``points_marker_n3``: the query points' positions when tracking starts (the annotation)."""
+        self.camera = camera
+        self.config = config or LiveFlowConfig()
+        self.points = np.asarray(points_marker_n3, dtype=np.float64).copy()
+        n = len(self.points)
+        self.seen = np.zeros(n, dtype=bool)  # observed in the last tick
+        self.template_gray: list[np.ndarray | None] = [None] * n  # the last image each point was seen in
+        self.template_pose: list[np.ndarray | None] = [None] * n  # ... and that image's T_marker_cam
+        self.template_uv = np.full((n, 2), np.nan)  # ... and its pixel there
+        self.uv = np.full((n, 2), np.nan)  # pixel in the live image (NaN when not seen)
+
+    @classmethod
+    def from_pixels(
+        cls,
+        camera: PinholeCamera,
+        uv_n2: np.ndarray,
+        rgb: np.ndarray,
+        depth_m: np.ndarray,
+        T_marker_cam: np.ndarray,
+        config: LiveFlowConfig | None = None,
+    ) -> LiveFlow:
+        """Start from query pixels in a first frame where every point is visible (clicked or transferred)."""
+        cfg = config or LiveFlowConfig()
+        uv = np.asarray(uv_n2, dtype=np.float64)
+        z = robust_depth_at(np.asarray(depth_m)[None], uv[None], window=cfg.depth_window)[0]
+        if not np.all(np.isfinite(z)):
+            bad = np.flatnonzero(~np.isfinite(z)).tolist()
+            raise ValueError(f"query points {bad}: no depth reading at their pixels in the first frame")
+        flow = cls(camera, transform_points(T_marker_cam, camera.unproject(uv, z)), cfg)
+        flow.step(rgb, depth_m, T_marker_cam)
+        return flow
+
+    def step(self, rgb: np.ndarray, depth_m: np.ndarray, T_marker_cam: np.ndarray) -> np.ndarray:
+        """One tick: the flow ``(N, 4)`` in the marker frame (position, indicator) for this image."""
+        cfg = self.config
+        gray = to_gray(rgb)
+        depth = np.asarray(depth_m, dtype=np.float64)
+        T_cam_marker = invert_transform(T_marker_cam)
+        guess, z_pred = self.camera.project(transform_points(T_cam_marker, self.points))
+        in_view = self.camera.in_image(guess, cfg.margin_px) & (z_pred > 0)
+        found = np.full_like(guess, np.nan)
+        tracked = np.zeros(len(self.points), dtype=bool)
+        # Points with a template: LK from the image each was last seen in (grouped by that image).
+        for template in {id(t): t for t in self.template_gray if t is not None}.values():
+            idx = np.flatnonzero(np.array([t is template for t in self.template_gray]) & in_view)
+            if len(idx):
+                T_marker_template = self.template_pose[idx[0]]
+                warped = warp_to_view(template, T_marker_template, depth, T_marker_cam, self.camera)
+                uv, ok = track_points(warped, guess[idx], gray, guess[idx], cfg.lk)
+                found[idx[ok]] = uv[ok]
+                tracked[idx[ok]] = True
+        # Points never seen: their predicted pixel, if the depth there is theirs.
+        fresh = in_view & np.array([t is None for t in self.template_gray])
+        found[fresh] = guess[fresh]
+        candidate = tracked | fresh
+        z = np.full(len(self.points), np.nan)
+        if candidate.any():
+            z[candidate] = robust_depth_at(depth[None], found[candidate][None], window=cfg.depth_window)[0]
+        jump = np.where(tracked, cfg.max_depth_jump_m, cfg.same_surface_m)
+        with np.errstate(invalid="ignore"):
+            seen = candidate & np.isfinite(z) & (np.abs(z - z_pred) <= jump)
+            seen &= self.camera.in_image(found, cfg.margin_px)
+        p_cam = self.camera.unproject(np.where(seen[:, None], found, 0.0), np.where(seen, z, 0.0))
+        observed = transform_points(T_marker_cam, p_cam)
+        self.points = hold_last_valid(
+            np.stack([self.points, observed]), np.stack([np.ones_like(seen), seen])
+        )[1]
+        for i in np.flatnonzero(seen):
+            self.template_gray[i] = gray
+            self.template_pose[i] = np.asarray(T_marker_cam, dtype=np.float64)
+        self.template_uv[seen] = found[seen]
+        self.uv = np.where(seen[:, None], found, np.nan)
+        self.seen = seen
+        return np.concatenate([self.points, seen[:, None].astype(np.float64)], axis=1)
