@@ -43,17 +43,31 @@ class LiveFlowConfig:
     same_surface_m: float = 0.02  # a point without a template is seen when depth matches within this
     depth_window: int = DEFAULT_DEPTH_WINDOW  # robust depth window, pixels (as the converter)
     margin_px: float = 3.0  # a point this close to the border counts as outside the image
+    min_supports: int = 3  # support features a query point needs for a motion prediction
+    max_supports: int = 20  # support features seeded per query point
+    support_radius_px: float = 25.0  # support features are seeded within this image radius ...
+    support_radius_m: float = 0.04  # ... and this 3D distance of their query point (its surface)
+    warp_template: bool = True  # warp the template into the live view (camera motion) before LK
+    depth_fallback: bool = True  # a point LK loses is still seen where the depth at its predicted pixel fits
 
 
 def warp_to_view(
     template_gray: np.ndarray,
+    template_depth_m: np.ndarray,
     T_marker_template: np.ndarray,
+    live_gray: np.ndarray,
     depth_m: np.ndarray,
     T_marker_cam: np.ndarray,
     camera: PinholeCamera,
+    occlusion_m: float = 0.02,
 ) -> np.ndarray:
-    """The template image as the live camera would see it: each live pixel's 3D point (live depth) looked
-    up in the template view (inverse warping); pixels without depth are black."""
+    """The template image as the live camera would see it (inverse warping with the live depth).
+
+    Each live pixel's 3D point is looked up in the template view. Where the template did not see that
+    point (no live depth, outside the template, or hidden there: the template's depth is nearer by more
+    than ``occlusion_m``), the live pixel is kept, so that unknown areas neither add false edges nor
+    ghosts of the occluder that Lucas-Kanade's coarse pyramid levels would lock on to.
+    """
     h, w = depth_m.shape
     vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
     p_live = camera.unproject(np.stack([uu, vv], axis=-1), depth_m)
@@ -61,7 +75,18 @@ def warp_to_view(
     uv, z = camera.project(transform_points(T_template_cam, p_live))
     missing = ~(np.asarray(depth_m) > 0) | ~(z > 0)
     map_xy = np.where(missing[..., None], -1.0, uv).astype(np.float32)
-    return cv2.remap(template_gray, map_xy[..., 0], map_xy[..., 1], cv2.INTER_LINEAR, borderValue=0)
+    z_template = cv2.remap(
+        np.asarray(template_depth_m, dtype=np.float32),
+        map_xy[..., 0],
+        map_xy[..., 1],
+        cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
+    with np.errstate(invalid="ignore"):
+        missing |= ~(z_template > 0) | (z_template < z - occlusion_m)
+    warped = cv2.remap(template_gray, map_xy[..., 0], map_xy[..., 1], cv2.INTER_LINEAR, borderValue=0)
+    return np.where(missing, live_gray, warped).astype(np.uint8)
 
 
 class LiveFlow:
@@ -77,9 +102,16 @@ class LiveFlow:
         n = len(self.points)
         self.seen = np.zeros(n, dtype=bool)  # observed in the last tick
         self.template_gray: list[np.ndarray | None] = [None] * n  # the last image each point was seen in
-        self.template_pose: list[np.ndarray | None] = [None] * n  # ... and that image's T_marker_cam
+        self.template_depth: list[np.ndarray | None] = [None] * n  # ... its depth image
+        self.template_pose: list[np.ndarray | None] = [None] * n  # ... and its T_marker_cam
         self.template_uv = np.full((n, 2), np.nan)  # ... and its pixel there
         self.uv = np.full((n, 2), np.nan)  # pixel in the live image (NaN when not seen)
+        # Support features: corners near each query point on its surface, tracked frame to frame; their
+        # median 3D displacement predicts where a moved object's query point is before LK refines it.
+        self.support_uv = np.empty((0, 2))  # pixel in the previous image
+        self.support_p = np.empty((0, 3))  # 3D position, marker frame
+        self.support_owner = np.empty(0, dtype=np.int64)  # the query point each one supports
+        self._previous_gray: np.ndarray | None = None
 
     @classmethod
     def from_pixels(
@@ -108,7 +140,8 @@ class LiveFlow:
         gray = to_gray(rgb)
         depth = np.asarray(depth_m, dtype=np.float64)
         T_cam_marker = invert_transform(T_marker_cam)
-        guess, z_pred = self.camera.project(transform_points(T_cam_marker, self.points))
+        predicted = self.points + self._support_motion(gray, depth, T_marker_cam)
+        guess, z_pred = self.camera.project(transform_points(T_cam_marker, predicted))
         in_view = self.camera.in_image(guess, cfg.margin_px) & (z_pred > 0)
         found = np.full_like(guess, np.nan)
         tracked = np.zeros(len(self.points), dtype=bool)
@@ -116,13 +149,29 @@ class LiveFlow:
         for template in {id(t): t for t in self.template_gray if t is not None}.values():
             idx = np.flatnonzero(np.array([t is template for t in self.template_gray]) & in_view)
             if len(idx):
-                T_marker_template = self.template_pose[idx[0]]
-                warped = warp_to_view(template, T_marker_template, depth, T_marker_cam, self.camera)
+                i0 = idx[0]
+                if not cfg.warp_template:  # LK from the template itself, from its pixel there
+                    uv, ok = track_points(template, self.template_uv[idx], gray, guess[idx], cfg.lk)
+                    found[idx[ok]] = uv[ok]
+                    tracked[idx[ok]] = True
+                    continue
+                warped = warp_to_view(
+                    template,
+                    self.template_depth[i0],
+                    self.template_pose[i0],
+                    gray,
+                    depth,
+                    T_marker_cam,
+                    self.camera,
+                )
                 uv, ok = track_points(warped, guess[idx], gray, guess[idx], cfg.lk)
                 found[idx[ok]] = uv[ok]
                 tracked[idx[ok]] = True
-        # Points never seen: their predicted pixel, if the depth there is theirs.
-        fresh = in_view & np.array([t is None for t in self.template_gray])
+        # Points never seen or lost by LK (no texture, or the check failed): their predicted pixel, if the
+        # depth there is theirs (within ``same_surface_m``).
+        fresh = in_view & ~tracked
+        if not cfg.depth_fallback:
+            fresh &= np.array([t is None for t in self.template_gray])
         found[fresh] = guess[fresh]
         candidate = tracked | fresh
         z = np.full(len(self.points), np.nan)
@@ -139,8 +188,59 @@ class LiveFlow:
         )[1]
         for i in np.flatnonzero(seen):
             self.template_gray[i] = gray
+            self.template_depth[i] = depth
             self.template_pose[i] = np.asarray(T_marker_cam, dtype=np.float64)
         self.template_uv[seen] = found[seen]
         self.uv = np.where(seen[:, None], found, np.nan)
         self.seen = seen
+        self._seed_supports(gray, depth, T_marker_cam)
+        self._previous_gray = gray
         return np.concatenate([self.points, seen[:, None].astype(np.float64)], axis=1)
+
+    def _support_motion(self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray) -> np.ndarray:
+        """Track the support features into ``gray``; per query point the median 3D displacement of its
+        surviving supports (zero with fewer than ``min_supports``), ``(N, 3)``. Lost supports are dropped."""
+        cfg = self.config
+        motion = np.zeros_like(self.points)
+        if self._previous_gray is None or len(self.support_p) == 0:
+            return motion
+        guess, z_pred = self.camera.project(transform_points(invert_transform(T_marker_cam), self.support_p))
+        uv, ok = track_points(self._previous_gray, self.support_uv, gray, guess, cfg.lk)
+        z = np.full(len(uv), np.nan)
+        if ok.any():
+            z[ok] = robust_depth_at(depth[None], uv[ok][None], window=cfg.depth_window)[0]
+        with np.errstate(invalid="ignore"):
+            ok &= np.isfinite(z) & (np.abs(z - z_pred) <= cfg.max_depth_jump_m)
+        p_new = transform_points(T_marker_cam, self.camera.unproject(uv[ok], z[ok]))
+        delta = p_new - self.support_p[ok]
+        owner = self.support_owner[ok]
+        for i in range(len(self.points)):
+            mine = owner == i
+            if mine.sum() >= cfg.min_supports:
+                motion[i] = np.median(delta[mine], axis=0)
+        self.support_uv, self.support_p, self.support_owner = uv[ok], p_new, owner
+        return motion
+
+    def _seed_supports(self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray) -> None:
+        """New support corners for every seen query point that has too few: Shi-Tomasi corners within
+        ``support_radius_px`` whose 3D point lies within ``support_radius_m`` of it."""
+        cfg = self.config
+        counts = np.bincount(self.support_owner, minlength=len(self.points))
+        h, w = gray.shape
+        for i in np.flatnonzero(self.seen & (counts < cfg.min_supports)):
+            mask = np.zeros((h, w), dtype=np.uint8)
+            cv2.circle(mask, tuple(int(np.rint(c)) for c in self.uv[i]), int(cfg.support_radius_px), 255, -1)
+            corners = cv2.goodFeaturesToTrack(gray, cfg.max_supports, 0.01, 3, mask=mask)
+            if corners is None:
+                continue
+            uv = corners.reshape(-1, 2).astype(np.float64)
+            z = robust_depth_at(depth[None], uv[None], window=cfg.depth_window)[0]
+            ok = np.isfinite(z)
+            p = transform_points(T_marker_cam, self.camera.unproject(uv[ok], z[ok]))
+            near = np.linalg.norm(p - self.points[i], axis=1) <= cfg.support_radius_m
+            keep = self.support_owner != i
+            self.support_uv = np.concatenate([self.support_uv[keep], uv[ok][near]])
+            self.support_p = np.concatenate([self.support_p[keep], p[near]])
+            self.support_owner = np.concatenate(
+                [self.support_owner[keep], np.full(int(near.sum()), i, dtype=np.int64)]
+            )
