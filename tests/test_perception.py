@@ -1,0 +1,147 @@
+"""Live perception: Lucas-Kanade tracking, its forward-backward check, the depth-consistency rule,
+query-point transfer by feature matching, and the live flow against the simulation's truth."""
+
+import cv2
+import numpy as np
+import pytest
+
+from lerobot_egoavflow.geometry.camera import D435_COLOR
+from lerobot_egoavflow.geometry.se3 import transform_points
+from lerobot_egoavflow.perception.live_flow import LiveFlow
+from lerobot_egoavflow.perception.query_points import (
+    QueryPointError,
+    load_query_pixels,
+    parse_query_pixels,
+    transfer_query_pixels,
+)
+from lerobot_egoavflow.perception.tracker import CoTrackerOnline, track_points
+
+CAMERA = D435_COLOR.scaled(0.5)  # 320 x 240
+
+
+def _texture(h: int = 240, w: int = 320, seed: int = 0) -> np.ndarray:
+    """A smooth random texture (blurred noise): every window has gradients in both directions."""
+    noise = np.random.default_rng(seed).uniform(0, 255, size=(h, w)).astype(np.float32)
+    return cv2.normalize(cv2.GaussianBlur(noise, (0, 0), 2.0), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+
+def _shift(image: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    M = np.float32([[1, 0, dx], [0, 1, dy]])
+    return cv2.warpAffine(image, M, image.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def test_lk_recovers_a_known_shift():
+    src = _texture()
+    dst = _shift(src, 6.5, -3.25)
+    uv = np.array([[100.0, 80.0], [200.0, 150.0], [160.0, 120.0]])
+    found, ok = track_points(src, uv, dst)
+    assert ok.all()
+    np.testing.assert_allclose(found - uv, np.tile([6.5, -3.25], (3, 1)), atol=0.1)
+
+
+def test_forward_backward_check_rejects_an_occluded_point():
+    src = _texture()
+    dst = _shift(src, 4.0, 0.0)
+    cv2.rectangle(dst, (180, 130), (240, 190), 90, -1)  # a plain occluder over the second point
+    uv = np.array([[100.0, 80.0], [210.0, 160.0]])
+    found, ok = track_points(src, uv, dst)
+    assert ok.tolist() == [True, False]
+    np.testing.assert_allclose(found[0] - uv[0], [4.0, 0.0], atol=0.1)
+
+
+def test_depth_consistency_marks_a_nearer_surface_occluded():
+    """A static textured plane 0.6 m away; a surface 15 cm in front of a point hides it, while a 3 cm
+    bump (within the public code's 10 cm rule) does not."""
+    rgb = np.repeat(_texture()[..., None], 3, axis=-1)
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    T_marker_cam = np.eye(4)
+    uv = np.array([[100.0, 80.0], [220.0, 160.0]])
+    flow = LiveFlow.from_pixels(CAMERA, uv, rgb, depth, T_marker_cam)
+    assert flow.seen.all()
+    np.testing.assert_allclose(flow.points, CAMERA.unproject(uv, np.full(2, 0.6)), atol=1e-9)
+    occluded = depth.copy()
+    occluded[150:171, 210:231] = 0.45  # 15 cm nearer at the second point
+    out = flow.step(rgb, occluded, T_marker_cam)
+    assert out[:, 3].tolist() == [1.0, 0.0]
+    np.testing.assert_allclose(out[1, :3], CAMERA.unproject(uv[1], 0.6), atol=1e-9)  # held (last valid)
+    bump = depth.copy()
+    bump[150:171, 210:231] = 0.57
+    out = flow.step(rgb, bump, T_marker_cam)
+    assert out[:, 3].tolist() == [1.0, 1.0]
+    assert out[1, 2] == pytest.approx(0.57, abs=1e-6)
+
+
+def test_live_flow_follows_a_known_camera_motion():
+    """The camera slides 4 cm along x over a textured plane: the points stay put in the marker frame."""
+    tex = _texture(480, 640)
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    T0 = np.eye(4)
+    uv = np.array([[120.0, 100.0], [200.0, 140.0]])
+    img0 = cv2.resize(tex, (CAMERA.width, CAMERA.height))
+    flow = LiveFlow.from_pixels(CAMERA, uv, img0, depth, T0)
+    points0 = flow.points.copy()
+    dx_m = 0.04
+    dx_px = CAMERA.fx * dx_m / 0.6
+    img1 = _shift(img0, -dx_px, 0.0)
+    T1 = np.eye(4)
+    T1[0, 3] = dx_m
+    out = flow.step(img1, depth, T1)
+    assert out[:, 3].all()
+    np.testing.assert_allclose(out[:, :3], points0, atol=2e-3)
+
+
+def test_feature_matching_transfers_query_points_through_a_homography():
+    ref = np.repeat(_texture(seed=3)[..., None], 3, axis=-1)
+    H = np.array([[0.95, 0.08, 12.0], [-0.06, 1.02, -8.0], [1e-4, -5e-5, 1.0]])
+    img = cv2.warpPerspective(ref, H, (ref.shape[1], ref.shape[0]), borderMode=cv2.BORDER_REFLECT)
+    uv_ref = np.array([[80.0, 60.0], [160.0, 120.0], [230.0, 170.0]])
+    expected = cv2.perspectiveTransform(uv_ref.reshape(-1, 1, 2), H).reshape(-1, 2)
+    found = transfer_query_pixels(ref, uv_ref, img)
+    assert np.linalg.norm(found - expected, axis=1).max() < 2.0
+    with pytest.raises(QueryPointError, match=r"feature matches|no ORB features"):
+        transfer_query_pixels(ref, uv_ref, np.full_like(ref, 128))
+
+
+def test_query_pixels_from_json_and_cli(tmp_path):
+    path = tmp_path / "points.json"
+    path.write_text('{"points": [[10, 20], [30.5, 40]]}')
+    np.testing.assert_allclose(load_query_pixels(path), [[10, 20], [30.5, 40]])
+    np.testing.assert_allclose(parse_query_pixels("10,20; 30.5,40"), [[10, 20], [30.5, 40]])
+    path.write_text('{"points": [[10, 20, 3]]}')
+    with pytest.raises(QueryPointError, match=r"points\.json: points"):
+        load_query_pixels(path)
+    with pytest.raises(QueryPointError, match="expected"):
+        parse_query_pixels("10;20")
+
+
+def test_cotracker_needs_its_checkpoint_on_disk(tmp_path):
+    with pytest.raises(FileNotFoundError, match="never fetched at run time"):
+        CoTrackerOnline(tmp_path / "scaled_online.pth")
+
+
+@pytest.mark.slow
+def test_live_flow_matches_the_simulation_truth():
+    """Acceptance: a scripted-oracle episode with ``perception="live"``; while both agree a point is seen
+    the live position is within 1 cm (median) of the truth, and the indicators agree >= 95 %."""
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+    from lerobot_egoavflow.sim.oracle import ScriptedOracle
+    from lerobot_egoavflow.sim.scene import T_MARKER_WORLD
+
+    env = EgoAVFlowEnv("spray", pixels=False, perception="live")
+    oracle = ScriptedOracle(env, "oracle")
+    obs, _ = env.reset(seed=1000, options=oracle.reset_options())
+    oracle.reset()
+    errors, agree, total = [], 0, 0
+    for _ in range(40):
+        truth = transform_points(T_MARKER_WORLD, env.task_spec.points_world(env.object_pose_world()))
+        visible = env._last_visible
+        live_seen = obs["flow"][:, 3] > 0.5
+        agree += int((live_seen == visible).sum())
+        total += len(visible)
+        both = live_seen & visible
+        errors += list(np.linalg.norm(obs["flow"][both, :3] - truth[both], axis=1))
+        obs, _, terminated, truncated, _ = env.step(oracle.act())
+        if terminated or truncated:
+            break
+    assert np.median(errors) < 0.01
+    assert agree / total >= 0.95
