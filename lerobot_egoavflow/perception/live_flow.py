@@ -47,6 +47,7 @@ class LiveFlowConfig:
     max_supports: int = 20  # support features seeded per query point
     support_radius_px: float = 25.0  # support features are seeded within this image radius ...
     support_radius_m: float = 0.04  # ... and this 3D distance of their query point (its surface)
+    max_correction_px: float = 3.0  # most LK may move a support-predicted point from its prediction
     warp_template: bool = True  # warp the template into the live view (camera motion) before LK
     depth_fallback: bool = True  # a point LK loses is still seen where the depth at its predicted pixel fits
 
@@ -112,6 +113,7 @@ class LiveFlow:
         self.support_p = np.empty((0, 3))  # 3D position, marker frame
         self.support_owner = np.empty(0, dtype=np.int64)  # the query point each one supports
         self._previous_gray: np.ndarray | None = None
+        self._motion = np.zeros_like(self.points)  # each query point's last predicted 3D motion
 
     @classmethod
     def from_pixels(
@@ -141,6 +143,7 @@ class LiveFlow:
         depth = np.asarray(depth_m, dtype=np.float64)
         T_cam_marker = invert_transform(T_marker_cam)
         predicted = self.points + self._support_motion(gray, depth, T_marker_cam)
+        supported = np.bincount(self.support_owner, minlength=len(self.points)) >= cfg.min_supports
         guess, z_pred = self.camera.project(transform_points(T_cam_marker, predicted))
         in_view = self.camera.in_image(guess, cfg.margin_px) & (z_pred > 0)
         found = np.full_like(guess, np.nan)
@@ -148,25 +151,27 @@ class LiveFlow:
         # Points with a template: LK from the image each was last seen in (grouped by that image).
         for template in {id(t): t for t in self.template_gray if t is not None}.values():
             idx = np.flatnonzero(np.array([t is template for t in self.template_gray]) & in_view)
-            if len(idx):
-                i0 = idx[0]
-                if not cfg.warp_template:  # LK from the template itself, from its pixel there
-                    uv, ok = track_points(template, self.template_uv[idx], gray, guess[idx], cfg.lk)
-                    found[idx[ok]] = uv[ok]
-                    tracked[idx[ok]] = True
-                    continue
-                warped = warp_to_view(
+            if not len(idx):
+                continue
+            if cfg.warp_template:
+                source = warp_to_view(
                     template,
-                    self.template_depth[i0],
-                    self.template_pose[i0],
+                    self.template_depth[idx[0]],
+                    self.template_pose[idx[0]],
                     gray,
                     depth,
                     T_marker_cam,
                     self.camera,
                 )
-                uv, ok = track_points(warped, guess[idx], gray, guess[idx], cfg.lk)
-                found[idx[ok]] = uv[ok]
-                tracked[idx[ok]] = True
+                uv, ok = track_points(source, guess[idx], gray, guess[idx], cfg.lk)
+            else:  # LK from the template itself, from the point's pixel there
+                uv, ok = track_points(template, self.template_uv[idx], gray, guess[idx], cfg.lk)
+            # Where the supports predict the point, LK only refines: a larger jump is LK sliding along a
+            # silhouette or onto the texture's next period, and the prediction stands.
+            jump_px = np.linalg.norm(uv - guess[idx], axis=1)
+            ok &= ~(supported[idx] & (jump_px > cfg.max_correction_px))
+            found[idx[ok]] = uv[ok]
+            tracked[idx[ok]] = True
         # Points never seen or lost by LK (no texture, or the check failed): their predicted pixel, if the
         # depth there is theirs (within ``same_surface_m``).
         fresh = in_view & ~tracked
@@ -203,8 +208,12 @@ class LiveFlow:
         cfg = self.config
         motion = np.zeros_like(self.points)
         if self._previous_gray is None or len(self.support_p) == 0:
+            self._motion = motion
             return motion
-        guess, z_pred = self.camera.project(transform_points(invert_transform(T_marker_cam), self.support_p))
+        # Constant velocity: each support is first expected where its query point's last motion takes it,
+        # so LK starts within a fraction of the (repetitive) texture's period of the answer.
+        prior = self.support_p + self._motion[self.support_owner]
+        guess, z_pred = self.camera.project(transform_points(invert_transform(T_marker_cam), prior))
         uv, ok = track_points(self._previous_gray, self.support_uv, gray, guess, cfg.lk)
         z = np.full(len(uv), np.nan)
         if ok.any():
@@ -219,6 +228,7 @@ class LiveFlow:
             if mine.sum() >= cfg.min_supports:
                 motion[i] = np.median(delta[mine], axis=0)
         self.support_uv, self.support_p, self.support_owner = uv[ok], p_new, owner
+        self._motion = motion
         return motion
 
     def _seed_supports(self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray) -> None:
@@ -227,7 +237,7 @@ class LiveFlow:
         cfg = self.config
         counts = np.bincount(self.support_owner, minlength=len(self.points))
         h, w = gray.shape
-        for i in np.flatnonzero(self.seen & (counts < cfg.min_supports)):
+        for i in np.flatnonzero(self.seen & (counts < cfg.max_supports // 2)):
             mask = np.zeros((h, w), dtype=np.uint8)
             cv2.circle(mask, tuple(int(np.rint(c)) for c in self.uv[i]), int(cfg.support_radius_px), 255, -1)
             corners = cv2.goodFeaturesToTrack(gray, cfg.max_supports, 0.01, 3, mask=mask)
