@@ -145,3 +145,41 @@ def test_live_flow_matches_the_simulation_truth():
             break
     assert np.median(errors) < 0.01
     assert agree / total >= 0.95
+
+
+def test_live_perception_state_and_camera_pose_match_the_simulation():
+    """FK + hand-eye (identity: the sim's camera body is the optical frame) against MuJoCo's own poses."""
+    from lerobot_egoavflow.perception.live_perception import GRIPPER_FRAME_OFFSET_M, LivePerception
+    from lerobot_egoavflow.robots.kinematics import RobotKinematics
+    from lerobot_egoavflow.sim import egoavflow_env
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+    from lerobot_egoavflow.sim.oracle import ScriptedOracle
+
+    assert egoavflow_env.GRIPPER_FRAME_OFFSET_M == GRIPPER_FRAME_OFFSET_M
+    env = EgoAVFlowEnv("spray", pixels=False)
+    oracle = ScriptedOracle(env, "oracle")
+    env.reset(seed=1000, options=oracle.reset_options())
+    oracle.reset()
+    for _ in range(3):
+        obs, *_ = env.step(oracle.act())
+    data = env.scene.data
+    perception = LivePerception(
+        env.camera,
+        RobotKinematics(env.wx.config),
+        RobotKinematics(env.z1.config),
+        env.wx.T_marker_base,
+        env.z1.T_marker_base,
+        np.eye(4),
+    )
+    rgb, depth, _ = env._ego.render(data, env.T_world_cam(), env.z1.camera_housing_body)
+    q_z1, q_wx = data.qpos[env.z1.qpos_adr], data.qpos[env.wx.qpos_adr]
+    uv, _ = env.camera.project(
+        transform_points(np.linalg.inv(env.T_world_cam()), env.object_pose_world()[None, :3, 3])
+    )
+    with pytest.raises(RuntimeError, match="before start"):
+        perception.step(rgb, depth, q_z1, q_wx, float(env._gripper_closed))
+    perception.start(uv, rgb, depth, q_z1)
+    out = perception.step(rgb, depth, q_z1, q_wx, float(env._gripper_closed))
+    np.testing.assert_allclose(out["observation.camera_pose"], obs["camera_pose"], atol=1e-4)
+    np.testing.assert_allclose(out["observation.state"], obs["agent_pos"], atol=1e-4)
+    assert out["observation.flow"].shape == (1, 4)

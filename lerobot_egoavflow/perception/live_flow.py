@@ -2,17 +2,23 @@
 
 Every tick, for each query point:
 
-1. its last 3D position (marker frame) is projected into the live camera: a predicted pixel and depth;
-2. the last image it was seen in (its template) is warped into the live view with the live depth and
-   the two camera poses (:func:`warp_to_view`), so the camera's own motion, known on a rig from the Z1's
-   kinematics and the hand-eye calibration, is taken out; Lucas-Kanade then tracks the point from the
-   warped template to the live image from the predicted pixel, which leaves it only the scene's motion,
-   with a forward-backward check (:func:`~lerobot_egoavflow.perception.tracker.track_points`);
-3. the depth at the found pixel is read as the converter reads it (a robust window median,
+1. its motion is predicted from its *support corners*: Shi-Tomasi corners seeded around it on its own
+   surface (within ``support_radius_m`` in 3D), tracked frame to frame by Lucas-Kanade from a
+   constant-velocity prior; the median 3D displacement of the surviving ones moves the point (a rigid
+   object's query points often sit on silhouettes or thin parts where LK alone slides off);
+2. the predicted position is projected into the live camera (its pose known on a rig from the Z1's
+   kinematics and the hand-eye calibration): a predicted pixel and depth;
+3. the last image the point was seen in (its template) is warped into the live view with the live depth
+   and both camera poses (:func:`warp_to_view`), and LK refines the predicted pixel from the warped
+   template to the live image, with a forward-backward check
+   (:func:`~lerobot_egoavflow.perception.tracker.track_points`); a supported point may move at most
+   ``max_correction_px`` from its prediction. A point LK loses is looked for at its predicted pixel;
+4. the depth at the found pixel is read as the converter reads it (a robust window median,
    :func:`~lerobot_egoavflow.flow3d.robust_depth_at`) and unprojected into the marker frame;
-4. depth consistency (the public EgoAVFlow code's rule): a reading more than ``max_depth_jump_m`` (10 cm)
-   from the predicted depth is another surface, so the point is occluded;
-5. the last-valid rule of the converter (:func:`~lerobot_egoavflow.flow3d.hold_last_valid`): an unseen
+5. depth consistency (the public EgoAVFlow code's rule): a reading more than ``max_depth_jump_m`` (10 cm)
+   from the predicted depth is another surface, so the point is occluded (``same_surface_m`` for a
+   point found at its prediction alone);
+6. the last-valid rule of the converter (:func:`~lerobot_egoavflow.flow3d.hold_last_valid`): an unseen
    point keeps its last observed position in the marker frame, with indicator 0.
 
 A point that has no image of its own yet (occluded when tracking started) is found by depth alone: it

@@ -1,0 +1,111 @@
+"""The policy's observation on a rig, tick by tick: ``observation.flow``, ``observation.state`` and
+``observation.camera_pose`` (:mod:`lerobot_egoavflow.features`) from the two arms' joints and the
+D435's colour and depth.
+
+The camera pose is the Z1's forward kinematics to its camera link composed with the hand-eye
+calibration; the state is the WidowX's gripper-equivalent pose (its tool point moved back along the
+tool's x axis, the frame the human demonstrations' hand poses are retargeted to) in the marker frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lerobot_egoavflow.features import CAMERA_POSE, FLOW, STATE
+from lerobot_egoavflow.geometry.camera import PinholeCamera
+from lerobot_egoavflow.geometry.pose_vector import camera_pose9_from_transform, gripper_pose10_from_transform
+from lerobot_egoavflow.geometry.se3 import make_transform
+from lerobot_egoavflow.robots.kinematics import RobotKinematics
+
+from .live_flow import LiveFlow, LiveFlowConfig
+
+# The simulation's WidowX uses the same offset (sim/egoavflow_env.py, GRIPPER_FRAME_OFFSET_M); the sim
+# sits above this layer, so the value is repeated here and checked equal in tests/test_perception.py.
+GRIPPER_FRAME_OFFSET_M = 0.04
+
+
+@dataclass(frozen=True)
+class LivePerceptionConfig:
+    flow: LiveFlowConfig = field(default_factory=LiveFlowConfig)  # the query-point tracker's settings
+    gripper_frame_offset_m: float = GRIPPER_FRAME_OFFSET_M  # gripper-equivalent point behind the tool point
+
+
+def gripper_pose_in_marker(
+    kinematics: RobotKinematics,
+    q: np.ndarray,
+    T_marker_base: np.ndarray,
+    gripper_closed: float,
+    offset_m: float = GRIPPER_FRAME_OFFSET_M,
+) -> np.ndarray:
+    """The WidowX's ``observation.state`` (10,): its gripper-equivalent pose from FK, marker frame."""
+    T_base_tool = kinematics.forward(np.asarray(q, dtype=np.float64))[0]
+    T_tool_gripper = make_transform(np.eye(3), np.array([-offset_m, 0.0, 0.0]))
+    return gripper_pose10_from_transform(T_marker_base @ T_base_tool @ T_tool_gripper, gripper_closed)
+
+
+def camera_pose_in_marker(
+    kinematics: RobotKinematics, q: np.ndarray, T_marker_base: np.ndarray, T_link_cam: np.ndarray
+) -> np.ndarray:
+    """``T_marker_cam`` (4, 4) from the Z1's FK to its camera link and the hand-eye ``T_link_cam``."""
+    link = kinematics.config.camera_link or kinematics.config.tool_link
+    return T_marker_base @ kinematics.forward(np.asarray(q, dtype=np.float64), link=link)[0] @ T_link_cam
+
+
+class LivePerception:
+    """Stateful across ticks (tracker, last-valid memory): the dataset's observation features per tick."""
+
+    def __init__(
+        self,
+        camera: PinholeCamera,
+        widowx: RobotKinematics,
+        z1: RobotKinematics,
+        T_marker_widowx_base: np.ndarray,
+        T_marker_z1_base: np.ndarray,
+        T_link_cam: np.ndarray,
+        config: LivePerceptionConfig | None = None,
+    ):
+        """``T_link_cam``: the hand-eye calibration (camera in the Z1's camera link)."""
+        self.camera = camera
+        self.widowx, self.z1 = widowx, z1
+        self.T_marker_widowx_base = np.asarray(T_marker_widowx_base, dtype=np.float64)
+        self.T_marker_z1_base = np.asarray(T_marker_z1_base, dtype=np.float64)
+        self.T_link_cam = np.asarray(T_link_cam, dtype=np.float64)
+        self.config = config or LivePerceptionConfig()
+        self.flow: LiveFlow | None = None
+
+    def T_marker_cam(self, q_z1: np.ndarray) -> np.ndarray:
+        return camera_pose_in_marker(self.z1, q_z1, self.T_marker_z1_base, self.T_link_cam)
+
+    def start(self, query_uv_n2: np.ndarray, rgb: np.ndarray, depth_m: np.ndarray, q_z1: np.ndarray) -> None:
+        """Start tracking the query pixels (clicked, or from :func:`transfer_query_pixels`) in a frame."""
+        self.flow = LiveFlow.from_pixels(
+            self.camera, query_uv_n2, rgb, depth_m, self.T_marker_cam(q_z1), self.config.flow
+        )
+
+    def step(
+        self,
+        rgb: np.ndarray,
+        depth_m: np.ndarray,
+        q_z1: np.ndarray,
+        q_widowx: np.ndarray,
+        gripper_closed: float,
+    ) -> dict[str, np.ndarray]:
+        """One tick: ``{observation.flow (N, 4), observation.state (10,), observation.camera_pose (9,)}``."""
+        if self.flow is None:
+            raise RuntimeError("LivePerception.step before start(): no query points to track")
+        T_marker_cam = self.T_marker_cam(q_z1)
+        flow_n4 = self.flow.step(rgb, depth_m, T_marker_cam)
+        state = gripper_pose_in_marker(
+            self.widowx,
+            q_widowx,
+            self.T_marker_widowx_base,
+            gripper_closed,
+            self.config.gripper_frame_offset_m,
+        )
+        return {
+            FLOW: flow_n4.astype(np.float32),
+            STATE: state.astype(np.float32),
+            CAMERA_POSE: camera_pose9_from_transform(T_marker_cam).astype(np.float32),
+        }
