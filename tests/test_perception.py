@@ -4,6 +4,8 @@ query-point transfer by feature matching, and the live flow against the simulati
 import cv2
 import numpy as np
 import pytest
+import trimesh
+from scipy.spatial import cKDTree
 
 from lerobot_egoavflow.geometry.camera import D435_COLOR
 from lerobot_egoavflow.geometry.se3 import transform_points
@@ -183,3 +185,47 @@ def test_live_perception_state_and_camera_pose_match_the_simulation():
     np.testing.assert_allclose(out["observation.camera_pose"], obs["camera_pose"], atol=1e-4)
     np.testing.assert_allclose(out["observation.state"], obs["agent_pos"], atol=1e-4)
     assert out["observation.flow"].shape == (1, 4)
+
+
+def test_arm_mask_matches_the_rendered_arms_and_keeps_them_out_of_the_scene_mesh():
+    """The Embree mask of both arms' posed URDF meshes against the renderer's own segmentation; fused
+    masked depth leaves (almost) no surface on the arms, unmasked depth does."""
+    from lerobot_egoavflow.perception.live_scene import LiveSceneConfig, LiveSceneMesh, robot_mask
+    from lerobot_egoavflow.robots.kinematics import RobotKinematics
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+    from lerobot_egoavflow.sim.oracle import ScriptedOracle
+    from lerobot_egoavflow.sim.scene import T_MARKER_WORLD
+
+    env = EgoAVFlowEnv("spray", pixels=False)
+    oracle = ScriptedOracle(env, "oracle")
+    env.reset(seed=1000, options=oracle.reset_options())
+    oracle.reset()
+    for _ in range(4):  # the WidowX reaches into the view
+        env.step(oracle.act())
+    data, model = env.scene.data, env.scene.model
+    T_world_cam = env.T_world_cam()
+    T_marker_cam = T_MARKER_WORLD @ T_world_cam
+    _, depth, geom = env._ego.render(data, T_world_cam, env.z1.camera_housing_body)
+    arm_bodies = np.concatenate([env.wx.bodies, env.z1.bodies])
+    truth = (geom >= 0) & np.isin(model.geom_bodyid[np.maximum(geom, 0)], arm_bodies)
+    assert truth.mean() > 0.05  # the arms are in view
+    meshes = [
+        RobotKinematics(arm.config).posed_mesh(data.qpos[arm.qpos_adr], arm.T_marker_base)[0]
+        for arm in (env.wx, env.z1)
+    ]
+    mask = robot_mask(meshes, env.camera, T_marker_cam, depth, dilate_px=0)
+    iou = (mask & truth).sum() / (mask | truth).sum()
+    assert iou > 0.8, iou
+    cfg = LiveSceneConfig(integrate_every=1)
+    masked, unmasked = LiveSceneMesh(env.camera, cfg), LiveSceneMesh(env.camera, cfg)
+    masked.update(depth, T_marker_cam, meshes)
+    unmasked.update(depth, T_marker_cam, [])
+    arms = trimesh.util.concatenate(meshes)
+
+    arm_surface = cKDTree(trimesh.sample.sample_surface(arms, 50000, seed=0)[0])
+
+    def on_arms(mesh) -> float:
+        return float(np.mean(arm_surface.query(mesh.vertices)[0] < 0.01))
+
+    assert on_arms(unmasked.mesh()) > 0.01
+    assert on_arms(masked.mesh()) < 0.2 * on_arms(unmasked.mesh())

@@ -1,0 +1,95 @@
+"""The scene mesh ``M^e`` from live depth: the robots removed from each depth image, then TSDF fusion.
+
+The two arms move through the camera's view; fused as they are they would leave a trail of phantom
+obstacles in the environment mesh the view planner avoids. Each depth image is therefore masked
+with the arms' posed meshes (their forward kinematics in the marker frame), raycast from the camera
+with Embree: a pixel whose ray hits an arm no farther than the measured depth (plus a margin) is the
+arm, and is dropped, with a few pixels of dilation for the calibration error. Integration runs every
+``integrate_every`` ticks, which bounds the cost per tick (``benchmarks/bench_deploy.py`` measures it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import trimesh
+from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+from lerobot_egoavflow.geometry.camera import PinholeCamera
+from lerobot_egoavflow.planning.scene_reconstruction import TSDFVolume
+
+
+@dataclass(frozen=True)
+class LiveSceneConfig:
+    voxel_size_m: float = 0.01  # TSDF voxel edge
+    bounds_min: tuple[float, float, float] = (-0.5, -0.5, -0.1)  # reconstructed box, marker frame
+    bounds_max: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    integrate_every: int = 4  # fuse every k-th tick (1 Hz at the paper's 4 Hz control)
+    mask_margin_m: float = 0.02  # an arm hit this far behind the measured depth still masks the pixel
+    mask_dilate_px: int = 3  # dilation of the arm mask (calibration and depth-edge error)
+
+
+def robot_mask(
+    meshes_marker: list[trimesh.Trimesh],
+    camera: PinholeCamera,
+    T_marker_cam: np.ndarray,
+    depth_m: np.ndarray,
+    margin_m: float = 0.02,
+    dilate_px: int = 3,
+) -> np.ndarray:
+    """``(H, W)`` bool: pixels showing one of the posed meshes (marker frame), by Embree raycasting."""
+    h, w = depth_m.shape
+    mask = np.zeros((h, w), dtype=bool)
+    if not meshes_marker:
+        return mask
+    mesh = trimesh.util.concatenate(meshes_marker)
+    rays_cam = camera.pixel_rays().reshape(-1, 3)  # z = 1 per pixel, row-major
+    R, t = np.asarray(T_marker_cam)[:3, :3], np.asarray(T_marker_cam)[:3, 3]
+    directions = rays_cam @ R.T
+    origins = np.broadcast_to(t, directions.shape)
+    locations, index_ray, _ = RayMeshIntersector(mesh).intersects_location(
+        origins, directions, multiple_hits=False
+    )
+    if len(index_ray) == 0:
+        return mask
+    z_hit = (locations - t) @ R[:, 2]  # depth along the optical axis
+    depth = np.asarray(depth_m, dtype=np.float64).reshape(-1)
+    measured = depth[index_ray]
+    arm = ~(measured > 0) | (z_hit <= measured + margin_m)
+    mask.reshape(-1)[index_ray[arm]] = True
+    if dilate_px > 0:
+        kernel = np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), dtype=np.uint8)
+        mask = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
+    return mask
+
+
+class LiveSceneMesh:
+    """Environment mesh from the live depth stream, the arms masked out, fused every k-th tick."""
+
+    def __init__(self, camera: PinholeCamera, config: LiveSceneConfig | None = None):
+        self.camera = camera
+        self.config = config or LiveSceneConfig()
+        cfg = self.config
+        self.volume = TSDFVolume(cfg.voxel_size_m, bounds_min=cfg.bounds_min, bounds_max=cfg.bounds_max)
+        self.ticks = 0
+        self.last_mask: np.ndarray | None = None
+
+    def update(
+        self, depth_m: np.ndarray, T_marker_cam: np.ndarray, arm_meshes_marker: list[trimesh.Trimesh]
+    ) -> bool:
+        """One tick; returns whether this tick's depth was fused."""
+        cfg = self.config
+        self.ticks += 1
+        if (self.ticks - 1) % cfg.integrate_every:
+            return False
+        mask = robot_mask(
+            arm_meshes_marker, self.camera, T_marker_cam, depth_m, cfg.mask_margin_m, cfg.mask_dilate_px
+        )
+        self.volume.integrate(np.where(mask, 0.0, depth_m), self.camera, T_marker_cam)
+        self.last_mask = mask
+        return True
+
+    def mesh(self) -> trimesh.Trimesh:
+        return self.volume.extract_mesh()
