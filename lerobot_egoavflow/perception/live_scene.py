@@ -45,8 +45,21 @@ def robot_mask(
     if not meshes_marker:
         return mask
     mesh = trimesh.util.concatenate(meshes_marker)
-    rays_cam = camera.pixel_rays().reshape(-1, 3)  # z = 1 per pixel, row-major
     R, t = np.asarray(T_marker_cam)[:3, :3], np.asarray(T_marker_cam)[:3, 3]
+    # Only the pixels inside the meshes' projected bounding box are cast (all of them when a vertex is
+    # behind the camera, where the projection is not bounded).
+    p_cam = (np.asarray(mesh.vertices) - t) @ R
+    if np.all(p_cam[:, 2] > 1e-3):
+        uv, _ = camera.project(p_cam)
+        u0, v0 = np.maximum(np.floor(uv.min(axis=0)).astype(int), 0)
+        u1, v1 = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + 1, (w, h))
+    else:
+        u0, v0, u1, v1 = 0, 0, w, h
+    if u1 <= u0 or v1 <= v0:
+        return mask
+    vv, uu = np.mgrid[v0:v1, u0:u1]
+    pixels = (vv * w + uu).reshape(-1)
+    rays_cam = camera.pixel_rays().reshape(-1, 3)[pixels]  # z = 1 per pixel
     directions = rays_cam @ R.T
     origins = np.broadcast_to(t, directions.shape)
     locations, index_ray, _ = RayMeshIntersector(mesh).intersects_location(
@@ -55,10 +68,10 @@ def robot_mask(
     if len(index_ray) == 0:
         return mask
     z_hit = (locations - t) @ R[:, 2]  # depth along the optical axis
-    depth = np.asarray(depth_m, dtype=np.float64).reshape(-1)
-    measured = depth[index_ray]
+    hit_pixels = pixels[index_ray]
+    measured = np.asarray(depth_m, dtype=np.float64).reshape(-1)[hit_pixels]
     arm = ~(measured > 0) | (z_hit <= measured + margin_m)
-    mask.reshape(-1)[index_ray[arm]] = True
+    mask.reshape(-1)[hit_pixels[arm]] = True
     if dilate_px > 0:
         kernel = np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), dtype=np.uint8)
         mask = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
