@@ -90,12 +90,17 @@ class EgoAVFlowEnvConfig(EnvConfig):
     wx_start_pose: list[float] | None = None
     # Manipulation arm: "widowx_ai" (Trossen WidowX AI, its published meshes) or "wx250s" (WidowX 250).
     arm: str = DEFAULT_MANIPULATION_ARM
+    # Where observation.flow comes from: "truth" (the simulator's query points and true visibility) or
+    # "live" (tracked in the rendered colour stream and unprojected with the rendered depth, as on a rig).
+    perception: str = "truth"
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
         if self.task not in TASK_NAMES:
             raise ValueError(f"--env.task must be one of {list(TASK_NAMES)}, got {self.task!r}")
+        if self.perception not in ("truth", "live"):
+            raise ValueError(f"--env.perception must be 'truth' or 'live', got {self.perception!r}")
         if not 0.0 <= self.min_visible_fraction <= 1.0:
             raise ValueError(f"--env.min_visible_fraction must be in [0, 1], got {self.min_visible_fraction}")
         if self.arm not in MANIPULATION_ARMS:
@@ -142,6 +147,7 @@ class EgoAVFlowEnvConfig(EnvConfig):
             "min_visible_fraction": self.min_visible_fraction,
             "wx_start_pose": self.wx_start_pose,
             "arm": self.arm,
+            "perception": self.perception,
         }
 
     def get_env_processors(self):
