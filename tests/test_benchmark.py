@@ -41,6 +41,10 @@ from lerobot_egoavflow.features import ACTION, FLOW, STATE
 TASK = "spray"
 # The --quick run's episode records as the benchmark wrote them before records carried a schema version.
 V1_RECORDS = Path(__file__).parent / "data" / "benchmark_quick_v1"
+# The --quick run's episode records with the current code, one evaluation thread (the known answer a
+# refactor must reproduce; rewritten, with `egoavflow-benchmark --quick --out DIR` and DIR/spray/eval/*,
+# only when a change of behaviour is intended).
+QUICK_RECORDS = Path(__file__).parent / "data" / "benchmark_quick"
 
 
 pytestmark = pytest.mark.usefixtures("single_thread")
@@ -296,7 +300,7 @@ def test_quick_benchmark_writes_every_output(quick_run):
         assert [r["seed"] for r in records] == list(range(n))
         if benchmark.evaluation_threads(None) == 1:  # the stored run's; another count changes the plans
             # The same episodes as the stored records of the --quick run, wall time aside.
-            expected = read_records(V1_RECORDS / f"{m}.jsonl")
+            expected = read_records(QUICK_RECORDS / f"{m}.jsonl")
             _assert_close(
                 [{**r, "wall_s": None} for r in records], [{**r, "wall_s": None} for r in expected], m
             )

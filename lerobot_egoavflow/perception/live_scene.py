@@ -38,8 +38,12 @@ def robot_mask(
     depth_m: np.ndarray,
     margin_m: float = 0.02,
     dilate_px: int = 3,
+    near_m: float = 0.05,
 ) -> np.ndarray:
-    """``(H, W)`` bool: pixels showing one of the posed meshes (marker frame), by Embree raycasting."""
+    """``(H, W)`` bool: pixels showing one of the posed meshes (marker frame), by Embree raycasting.
+
+    Rays start ``near_m`` in front of the camera (the D435 measures nothing closer), so the camera arm's
+    own housing around the optical centre does not mask the whole image."""
     h, w = depth_m.shape
     mask = np.zeros((h, w), dtype=bool)
     if not meshes_marker:
@@ -61,7 +65,7 @@ def robot_mask(
     pixels = (vv * w + uu).reshape(-1)
     rays_cam = camera.pixel_rays().reshape(-1, 3)[pixels]  # z = 1 per pixel
     directions = rays_cam @ R.T
-    origins = np.broadcast_to(t, directions.shape)
+    origins = t + near_m * directions  # directions have z = 1 in the camera frame
     locations, index_ray, _ = RayMeshIntersector(mesh).intersects_location(
         origins, directions, multiple_hits=False
     )
