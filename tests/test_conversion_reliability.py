@@ -201,7 +201,8 @@ DAMAGE = {
     "truncated_png": (_truncate_png, "corrupt or truncated image"),
     "bit_flipped_png": (_flip_png_bits, "corrupt or truncated image"),
     "truncated_jpeg": (_truncate_jpeg, "corrupt or truncated image"),
-    "corrupt_mp4_frame": (_corrupt_mp4_frame, "is corrupt"),
+    # FFmpeg reports the damage as a decoder error or as a frame flagged corrupt, by timing.
+    "corrupt_mp4_frame": (_corrupt_mp4_frame, "corrupt"),
 }
 
 
