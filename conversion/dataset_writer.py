@@ -544,6 +544,24 @@ def _spec_outliers(
     return out
 
 
+def staged_spec(
+    staging: Path, repo_id: str, options: ConversionOptions, writer: WriterOptions
+) -> DatasetSpec | None:
+    """The dataset shape an interrupted conversion in ``staging`` was started with (None: no such run);
+    a run started with other options or flags is refused."""
+    state_path = staging / STAGING_STATE_FILE
+    if not state_path.is_file():
+        return None
+    saved = json.loads(state_path.read_text())
+    spec = DatasetSpec(saved["spec"]["fps"], tuple(saved["spec"]["image_hw"]), saved["spec"]["n_points"])
+    if saved != _state(repo_id, spec, options, writer):
+        raise ConversionError(
+            f"{staging} was started with other options or flags ({state_path}); "
+            "rerun with the same ones, or delete it to start over"
+        )
+    return spec
+
+
 def _staging_dir(root: Path) -> Path:
     return root.parent / f".{root.name}.partial"
 
@@ -706,14 +724,7 @@ def _write_dataset_locked(
             f"an interrupted conversion was found at {staging}: pass --resume to continue it, or delete it"
         )
     state_path = staging / STAGING_STATE_FILE
-    if state_path.is_file():
-        saved = json.loads(state_path.read_text())
-        spec = DatasetSpec(saved["spec"]["fps"], tuple(saved["spec"]["image_hw"]), saved["spec"]["n_points"])
-        if saved != _state(repo_id, spec, options, writer):
-            raise ConversionError(
-                f"{staging} was started with other options or flags ({state_path}); "
-                "rerun with the same ones, or delete it to start over"
-            )
+    spec = staged_spec(staging, repo_id, options, writer) or spec
     if spec is None:
         spec = _choose_spec(probes, writer)
     if spec is None:

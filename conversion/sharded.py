@@ -48,6 +48,7 @@ from .dataset_writer import (
     _staging_dir,
     _state,
     convert_to_shard,
+    staged_spec,
 )
 from .quality import REPORT_FILE, EpisodeQuality, format_report, write_report
 from .raw_format import RawFormatError, list_episode_dirs, read_board
@@ -107,18 +108,11 @@ def plan_conversion(
         )
     staging = _staging_dir(root)
     state_path = staging / STAGING_STATE_FILE
-    spec = _choose_spec(_probe_all(episode_dirs)[0], writer)  # outliers fail alone in their task
-    if not state_path.is_file():  # a new conversion: markers of an earlier one to this root must not count
+    spec = staged_spec(staging, repo_id, options, writer)
+    if spec is None:  # a new conversion: markers of an earlier one to this root must not count
         for step in ("convert", "merge"):
             shutil.rmtree(logs_dir(root) / step / "completions", ignore_errors=True)
-    else:
-        saved = json.loads(state_path.read_text())
-        spec = DatasetSpec(saved["spec"]["fps"], tuple(saved["spec"]["image_hw"]), saved["spec"]["n_points"])
-        if saved != _state(repo_id, spec, options, writer):
-            raise ConversionError(
-                f"{staging} was started with other options or flags ({state_path}); "
-                "rerun with the same ones, or delete it to start over"
-            )
+        spec = _choose_spec(_probe_all(episode_dirs)[0], writer)  # outliers fail alone in their task
     if spec is None:
         spec = DatasetSpec(30, (480, 640), 1)  # every episode is unreadable; each will report why
     plan_path = staging / PLAN_FILE
