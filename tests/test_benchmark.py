@@ -14,10 +14,11 @@ import pytest
 
 from lerobot_egoavflow.experiments import benchmark
 from lerobot_egoavflow.experiments.benchmark import reports, stages
-from lerobot_egoavflow.experiments.benchmark.config import METHODS
+from lerobot_egoavflow.experiments.benchmark.config import BASELINE_METHODS, METHODS
 from lerobot_egoavflow.experiments.benchmark.records import (
     FAILURE_CATEGORIES,
     RECORD_V1_LATER_FIELDS,
+    RECORD_V2_LATER_FIELDS,
     RESULTS_SCHEMA_VERSION,
     SCHEMA_VERSION,
     EpisodeRecord,
@@ -25,7 +26,13 @@ from lerobot_egoavflow.experiments.benchmark.records import (
     read_records,
     write_records,
 )
-from lerobot_egoavflow.experiments.benchmark.statistics import mean_and_se, success_ratio, summarize_method
+from lerobot_egoavflow.experiments.benchmark.rollout import object_seen_success
+from lerobot_egoavflow.experiments.benchmark.statistics import (
+    compare_methods,
+    mean_and_se,
+    success_ratio,
+    summarize_method,
+)
 from lerobot_egoavflow.experiments.coverage import (
     CoverageConfig,
     CoverageResult,
@@ -36,7 +43,7 @@ from lerobot_egoavflow.experiments.coverage import (
     views_by_coverage,
     visible_share,
 )
-from lerobot_egoavflow.features import ACTION, FLOW, STATE
+from lerobot_egoavflow.features import ACTION, FLOW, IMAGE, STATE
 
 TASK = "spray"
 # The --quick run's episode records as the benchmark wrote them before records carried a schema version.
@@ -178,6 +185,23 @@ def test_summarize_method_counts_and_averages():
     assert s["steps_in_view_share"] == pytest.approx((1.0 + 0.5 + 0.0) / 3)
 
 
+def test_one_point_criterion_on_hand_built_sight_sequences():
+    """Placed, and at every step at least one of the object's points visible; no share required."""
+    assert object_seen_success(True, [4, 1, 1, 2, 4])  # one point of four suffices at every step
+    assert not object_seen_success(True, [4, 1, 0, 3, 4])  # one step without any: not seen throughout
+    assert not object_seen_success(False, [4, 4, 4])  # visible throughout but not placed
+    assert object_seen_success(True, [])  # nothing to violate (an episode placed at once)
+    # The three criteria on one episode whose object shows 1 of 4 points at one step (25 %): strict
+    # (70 %) and in-image differ from the one-point criterion exactly there.
+    a = {**_record(0, False, "out_of_view", 0.5, visible=(1.0, 0.25, 1.0)), "success_object_seen": True}
+    b = {**_record(0, False, "out_of_view", 0.4, visible=(1.0, 0.0, 1.0)), "success_object_seen": False}
+    assert summarize_method([a])["successes_object_seen"] == 1
+    assert summarize_method([a])["success_object_seen_ci95"] == pytest.approx((0.2065, 1.0), abs=1e-4)
+    c = compare_methods([{**a, "task": TASK}], [{**b, "task": TASK}])
+    assert (c["success_object_seen"]["a_only"], c["success_object_seen"]["b_only"]) == (1, 0)
+    assert (c["success"]["a_only"], c["success"]["b_only"]) == (0, 0)
+
+
 def test_threads_line_says_which_evaluations_did_not_log_their_threads():
     def results(*counts):
         methods = {f"m{i}": {"torch_threads": c} for i, c in enumerate(counts)}
@@ -215,7 +239,9 @@ def test_records_without_a_version_read_as_the_current_format(tmp_path):
     assert raw and all("schema_version" not in r for r in raw)
     records = read_records(V1_RECORDS / "egoavflow.jsonl")
     assert [r["schema_version"] for r in records] == [SCHEMA_VERSION] * len(raw)
-    assert [{k: v for k, v in r.items() if k != "schema_version"} for r in records] == raw  # nothing lost
+    later = ("schema_version", *RECORD_V2_LATER_FIELDS)
+    assert [{k: v for k, v in r.items() if k not in later} for r in records] == raw  # nothing lost
+    assert all(r["success_object_seen"] is None for r in records)  # not logged then
     assert set(records[0]) == set(EpisodeRecord.__annotations__)
     # The oldest records lack the fields logged later: they read as "not logged".
     path = tmp_path / "egoavflow.jsonl"
@@ -230,6 +256,32 @@ def test_records_without_a_version_read_as_the_current_format(tmp_path):
     write_records(path, [oldest])
     assert json.loads(path.read_text())["schema_version"] == SCHEMA_VERSION
     assert read_records(path) == [oldest]
+
+
+def test_version_2_records_read_with_the_one_point_criterion_not_available(tmp_path):
+    (current,) = [r for r in read_records(QUICK_RECORDS / "egoavflow.jsonl") if r["seed"] == 0]
+    assert current["schema_version"] == SCHEMA_VERSION == 3
+    assert isinstance(current["success_object_seen"], bool)
+    v2 = {k: v for k, v in current.items() if k not in RECORD_V2_LATER_FIELDS} | {"schema_version": 2}
+    path = tmp_path / "egoavflow.jsonl"
+    path.write_text(json.dumps(v2) + "\n")
+    (upgraded,) = read_records(path)
+    assert upgraded == {**current, "success_object_seen": None}
+    s = summarize_method([upgraded])
+    assert s["successes_object_seen"] is None and s["success_object_seen_ci95"] is None
+    assert summarize_method([current, upgraded])["successes_object_seen"] is None  # never counted as 0
+    pairs = compare_methods([upgraded], [current])
+    assert pairs["success_object_seen"] is None and pairs["success"]["pairs"] == 1
+    table = reports._success_rows(
+        {
+            "config": {"methods": ["egoavflow", "hvi"]},
+            "tasks": {"spray": {"methods": {"egoavflow": s, "hvi": summarize_method([current])}}},
+        },
+        "successes_object_seen",
+        "ratio_to_second_best_object_seen",
+    )
+    assert table[0].startswith("| HVI | 0/1") and table[1] == "| EgoAVFlow | n/a |\n"
+    assert table[2] == "| ratio to second best | (n/a) |\n"
 
 
 def test_records_of_a_newer_version_or_lacking_a_field_are_refused(tmp_path):
@@ -266,7 +318,7 @@ def _assert_close(actual, expected, where="record"):
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "results"
-    assert benchmark.main(["--quick", "--out", str(out)]) == 0
+    assert benchmark.main(["--quick", "--baselines", "--out", str(out)]) == 0
     return out
 
 
@@ -325,6 +377,15 @@ def test_quick_benchmark_writes_every_output(quick_run):
                 assert len(rp["final_candidate_rewards"]) == 10 and len(rp["candidate_reward_max"]) == 10
             if m == "fixed":
                 assert r["fixed_view"] == task["best_fixed_view"]["view"]
+            if m in BASELINE_METHODS:  # the camera follows EgoAVFlow's view planning
+                assert all(rp["view_sampling"] == "svdd" and "terms" in rp for rp in r["replans"])
+            # One visible point at every step is the weakest of the three criteria that count occlusion.
+            assert isinstance(r["success_object_seen"], bool) and (
+                r["success_object_seen"] or not r["success"]
+            )
+            assert r["success_object_seen"] == (
+                r["task_achieved"] and all(v > 0 for v in r["visible_fraction"])
+            )
             # The object's points are counted once per step, visible as often as the env said.
             total = sum(r["sight_counts"].values())
             assert total % r["steps"] == 0 and total > 0
@@ -334,10 +395,25 @@ def test_quick_benchmark_writes_every_output(quick_run):
             assert r["n_action_steps"] == 12 and r["oracle_tracking"] is False
         assert sum(s["sight_shares"].values()) == pytest.approx(1.0)
         assert s["successes_in_image"] == sum(r["success_in_image"] for r in records)
+        assert s["successes_object_seen"] == sum(r["success_object_seen"] for r in records)
     successes = {m: s["successes"] for m, s in task["methods"].items()}
     assert task["ratio_to_second_best"] == success_ratio(successes)
     in_image = {m: s["successes_in_image"] for m, s in task["methods"].items()}
     assert task["ratio_to_second_best_in_image"] == success_ratio(in_image)
+    seen = {m: s["successes_object_seen"] for m, s in task["methods"].items()}
+    assert task["ratio_to_second_best_object_seen"] == success_ratio(seen)
+    # The baselines: LeRobot's diffusion policy, trained by lerobot-train with EgoAVFlow's history and H.
+    assert set(task["baselines"]) == set(BASELINE_METHODS)
+    n_points = json.loads((out / TASK / "dataset" / "meta" / "info.json").read_text())["features"][FLOW][
+        "shape"
+    ][0]
+    for m, inputs in (("image_diffusion", {STATE: [10], IMAGE: [3, 240, 320]}), ("points_diffusion", None)):
+        cfg = json.loads((Path(task["baselines"][m]) / "config.json").read_text())
+        assert cfg["type"] == "diffusion" and cfg["output_features"]["action"]["shape"] == [10]
+        assert (cfg["n_obs_steps"], cfg["horizon"], cfg["n_action_steps"]) == (3, 16, 12)
+        shapes = {k: v["shape"] for k, v in cfg["input_features"].items()}
+        assert shapes == (inputs or {STATE: [10], "observation.environment_state": [4 * n_points]}), m
+        assert cfg["pretrained_backbone_weights"] is None  # nothing downloaded
     # The paired comparison counts the seeds straight from the records.
     mine = {r["seed"]: r for r in benchmark.read_records(out / TASK / "eval" / "egoavflow.jsonl")}
     assert set(task["paired"]) == set(METHODS) - {"egoavflow"}
@@ -347,6 +423,7 @@ def test_quick_benchmark_writes_every_output(quick_run):
         for key, field in (
             ("success", "success"),
             ("success_in_image", "success_in_image"),
+            ("success_object_seen", "success_object_seen"),
             ("placed", "task_achieved"),
         ):
             assert c[key]["a_only"] == sum(mine[r["seed"]][field] and not r[field] for r in other)
@@ -374,6 +451,8 @@ def test_quick_benchmark_writes_every_output(quick_run):
     assert "Where the object's query points were" in md and "behind the WidowX" in md
     assert f"Evaluation torch threads: {benchmark.evaluation_threads(None)}." in md
     assert "Success with the object inside the image" in md
+    assert "Success with at least one object point visible at every step" in md
+    assert "| Diffusion on images |" in md and "| Diffusion on 3D points |" in md
     assert len(task["start_pose"]["gripper_pose"]) == 10  # the demonstrations' typical start
     assert "pi_r and f on their own training demonstrations" in md and f"{fit['chunk_error_m']:.3f}" in md
     assert f"{fit['flow_error_m']:.3f} | {fit['flow_hold_baseline_m']:.3f} |" in md
@@ -480,7 +559,9 @@ def test_quick_benchmark_resumes_and_refuses_other_settings(quick_run):
     assert [r["seed"] for r in redone] == [r["seed"] for r in original]
     assert redone[0]["r_vis_mean"] == pytest.approx(original[0]["r_vis_mean"])  # seeded: the same episode
     assert json.loads((out / TASK / "state.json").read_text()) == state
-    assert fixed.read_text().splitlines() == current  # not redone (wall times too), rewritten as version 2
+    assert (
+        fixed.read_text().splitlines() == current
+    )  # not redone (wall times too), rewritten as the current version
 
     with pytest.raises(ValueError, match=r"config\.json.*train_steps"):
         benchmark.main(["--quick", "--out", str(out), "--steps", "3"])
@@ -609,3 +690,94 @@ def test_viz_of_a_results_folder_replays_the_folders_episode(quick_run, tmp_path
     assert f"{quick_run / 'doll' / 'state.json'} is missing" in capsys.readouterr().err
     assert viz.main(["--results", str(tmp_path), "--out", out]) == 2
     assert f"{tmp_path / 'config.json'} is missing" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------- robot-policy baselines
+def test_baseline_horizon_holds_the_executed_steps():
+    from lerobot_egoavflow.experiments.benchmark.baselines import diffusion_horizon
+
+    assert diffusion_horizon(3, 12, 3) == 16  # 2 history steps + 12 executed, a multiple of 8
+    assert diffusion_horizon(2, 8, 2) == 12  # 9 -> the next multiple of 4
+    assert diffusion_horizon(1, 8, 3) == 8
+
+
+@pytest.mark.slow  # two passes of LeRobot's dataset tools: about 9 s
+def test_points_baseline_dataset_holds_the_flat_points_and_the_gripper_target(tmp_path):
+    """The derived training set against its source, frame by frame (by the global index)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from policy_dataset import make_policy_dataset
+
+    from lerobot_egoavflow.experiments.benchmark.baselines import ENV_STATE, baseline_dataset
+
+    src = make_policy_dataset(tmp_path / "src", n_episodes=2, n_frames=10, n_points=3)
+    shapes = baseline_dataset(tmp_path / "src", src.repo_id, tmp_path / "pts", "egoavflow/pts", "points")
+    assert shapes == {STATE: [10], ENV_STATE: [12], ACTION: [10]}
+    dst = LeRobotDataset("egoavflow/pts", root=tmp_path / "pts")
+    assert FLOW not in dst.meta.features and "observation.camera_pose" not in dst.meta.features
+    src_rows = src.hf_dataset.with_format("numpy")
+    dst_rows = dst.hf_dataset.with_format("numpy")
+    by_index = {int(i): k for k, i in enumerate(src_rows["index"])}
+    k = [by_index[int(i)] for i in dst_rows["index"]]
+    flow = np.stack(src_rows[FLOW])[k]
+    np.testing.assert_allclose(np.stack(dst_rows[ENV_STATE]), flow.reshape(len(k), -1))
+    np.testing.assert_allclose(np.stack(dst_rows[ACTION]), np.stack(src_rows[ACTION])[k, :10])
+    np.testing.assert_allclose(np.stack(dst_rows[STATE]), np.stack(src_rows[STATE])[k])
+    # Statistics recomputed for what changed (the 10-D action, the flat points).
+    np.testing.assert_allclose(dst.meta.stats[ENV_STATE]["mean"], flow.reshape(len(k), -1).mean(0), atol=1e-5)
+    np.testing.assert_allclose(
+        dst.meta.stats[ACTION]["max"], np.stack(src_rows[ACTION])[:, :10].max(0), atol=1e-6
+    )
+    with pytest.raises(ValueError, match=r"observation\.images\.ego; convert the demonstrations with video"):
+        baseline_dataset(tmp_path / "src", src.repo_id, tmp_path / "img", "egoavflow/img", "images")
+
+
+class _OracleRobot:
+    """A robot-policy baseline that replays the scripted oracle's gripper targets (planned at the
+    episode's first observation, from the true start pose)."""
+
+    def __init__(self, env):
+        from lerobot_egoavflow.sim.oracle import ScriptedOracle
+
+        self.oracle, self.planned = ScriptedOracle(env, camera=0), False
+
+    def reset(self):
+        self.planned = False
+
+    def gripper_target(self, obs):
+        if not self.planned:
+            self.oracle.reset()
+            self.planned = True
+        return self.oracle.act()[:10].astype(np.float64)
+
+
+@pytest.mark.slow
+def test_baseline_rollout_replaying_the_oracle_reaches_the_oracles_success(quick_run):
+    """Only the robot policy is swapped: a stub that replays the oracle's gripper targets places the
+    object as the oracle does, whatever the camera (EgoAVFlow's plan) sees; the criteria follow from
+    the record's own per-step visibility."""
+    from lerobot_egoavflow.experiments.benchmark.rollout import PolicyRunner
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+    from lerobot_egoavflow.sim.oracle import ScriptedOracle
+
+    seed, length = 3, 60
+    oracle_env = EgoAVFlowEnv(TASK, pixels=False, episode_length=length)
+    oracle = ScriptedOracle(oracle_env, camera=0)
+    oracle_env.reset(seed=seed, options=oracle.reset_options())
+    oracle.reset()
+    oracle_steps, terminated, truncated = 0, False, False
+    while not (terminated or truncated):
+        _, _, terminated, truncated, info = oracle_env.step(oracle.act())
+        oracle_steps += 1
+    assert info["task_achieved"], "the oracle places the object on this seed"
+    env = EgoAVFlowEnv(TASK, pixels=False, episode_length=length)
+    runner = PolicyRunner(stages.trained_policy_dir(quick_run / TASK / "train"), env)
+    with pytest.raises(ValueError, match="robot_policy is needed by, and only by"):
+        runner.run_episode(seed, "points_diffusion")
+    rec = runner.run_episode(seed, "points_diffusion", robot_policy=_OracleRobot(env))
+    assert rec["method"] == "points_diffusion" and rec["schema_version"] == SCHEMA_VERSION
+    assert rec["task_achieved"] and rec["steps"] == oracle_steps  # placed at the oracle's step
+    assert rec["failure"] != "grasp_failure"
+    assert all(rp["view_sampling"] == "svdd" for rp in rec["replans"])  # EgoAVFlow's view planning
+    fractions = np.asarray(rec["visible_fraction"])
+    assert rec["success_object_seen"] == bool(rec["task_achieved"] and np.all(fractions > 0))
+    assert rec["success"] == bool(rec["task_achieved"] and np.all(fractions >= rec["in_view_threshold"]))

@@ -76,12 +76,13 @@ def test_paired_difference_mean_se_and_signed_rank_p():
     assert paired_difference([], [])["mean"] is None
 
 
-def _rec(task, seed, success, r_vis, in_image=None, failure=None):
+def _rec(task, seed, success, r_vis, in_image=None, failure=None, seen=None):
     return {
         "task": task,
         "seed": seed,
         "success": success,
         "success_in_image": success if in_image is None else in_image,
+        "success_object_seen": success if seen is None else seen,
         "task_achieved": success,
         "failure": failure or ("none" if success else "out_of_view"),
         "r_vis_mean": r_vis,
@@ -91,7 +92,7 @@ def _rec(task, seed, success, r_vis, in_image=None, failure=None):
 def test_compare_methods_pairs_by_task_and_seed():
     a = [
         _rec("spray", 0, True, 0.5),
-        _rec("spray", 1, False, 0.4, in_image=True),
+        _rec("spray", 1, False, 0.4, in_image=True, seen=True),
         _rec("towel", 0, False, 0.3, failure="grasp_failure"),
     ]
     # Another order, another task's seed 0, and a seed the first method lacks.
@@ -99,16 +100,20 @@ def test_compare_methods_pairs_by_task_and_seed():
         _rec("towel", 0, True, 0.1),
         _rec("spray", 2, True, 0.9),
         _rec("spray", 1, False, 0.2),
-        _rec("spray", 0, False, 0.5),
+        _rec("spray", 0, False, 0.5, seen=True),
     ]
     c = compare_methods(a, b)
     assert c["pairs"] == 3
     assert (c["success"]["a_only"], c["success"]["b_only"]) == (1, 1)  # spray 0 / towel 0
     assert (c["success_in_image"]["a_only"], c["success_in_image"]["b_only"]) == (2, 1)
     assert (c["placed"]["a_only"], c["placed"]["b_only"]) == (1, 1)
+    # one point seen: spray 1 only a's; spray 0 both; towel 0 only b's
+    assert (c["success_object_seen"]["a_only"], c["success_object_seen"]["b_only"]) == (1, 1)
     assert (c["grasp_failure"]["a_only"], c["grasp_failure"]["b_only"]) == (1, 0)  # towel 0
     assert c["r_vis"]["mean"] == pytest.approx(((0.5 - 0.5) + (0.4 - 0.2) + (0.3 - 0.1)) / 3)
-    older = [{k: v for k, v in r.items() if k not in ("success_in_image", "task_achieved")} for r in a]
+    later = ("success_in_image", "task_achieved", "success_object_seen")
+    older = [{k: v for k, v in r.items() if k not in later} for r in a]
     c_older = compare_methods(older, b)
     assert c_older["success_in_image"] is None and c_older["placed"] is None
+    assert c_older["success_object_seen"] is None
     assert c_older["success"] == c["success"]

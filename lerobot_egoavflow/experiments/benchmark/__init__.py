@@ -10,6 +10,15 @@ robot policy pi_r on the same seeded episodes:
   seeds by :func:`lerobot_egoavflow.sim.oracle.best_fixed_view` (the policy's camera output is
   replaced; its gripper output is used as is).
 
+With ``--baselines``, the robot-policy baselines of section V-C (:mod:`.baselines`) join them: LeRobot's
+``diffusion`` policy trained by ``lerobot-train`` on the same demonstrations, on the egocentric images
+(``image_diffusion``) or on the 3D flow points (``points_diffusion``), driving the WidowX while
+EgoAVFlow's view planning drives the camera.
+
+Three success criteria are recorded per episode: strict (70 % of the object's points visible at every
+step), in the image (the same, occlusion ignored) and one point seen (at least one of the object's
+points visible, occlusion counted, at every step: the paper's sentence read literally).
+
 It also runs the coverage analysis of section V-A (:mod:`lerobot_egoavflow.experiments.coverage`) and writes
 ``results.json``, ``results.md`` (Table I in the paper's style with the ratio to the second-best
 method, mean R_vis with standard errors, the failure breakdown of section V-D and the logged SVDD
@@ -25,14 +34,17 @@ the ablations that tell why a method fails (docs/results.md).
 
 Modules, lowest first: :mod:`.records` (the episode record and the folder's JSON files),
 :mod:`.config` (settings and resumable state), :mod:`.statistics`, :mod:`.rollout` (the in-process
-episode loop, :class:`PolicyRunner`), :mod:`.reports` (Markdown and figures), :mod:`.stages` (every
-stage and :func:`run_benchmark`), :mod:`.cli` (``main``).
+episode loop, :class:`PolicyRunner`), :mod:`.baselines` (the baselines' datasets, training arguments
+and rollout policy), :mod:`.reports` (Markdown and figures), :mod:`.stages` (every stage and
+:func:`run_benchmark`), :mod:`.cli` (``main``).
 """
 
 from lerobot_egoavflow.experiments.benchmark.cli import build_parser, config_from_args, main
 from lerobot_egoavflow.experiments.benchmark.config import (
+    BASELINE_METHODS,
     METHOD_LABELS,
     METHODS,
+    VIEW_METHODS,
     BenchmarkConfig,
     TaskState,
     check_config,
@@ -65,11 +77,13 @@ from lerobot_egoavflow.experiments.benchmark.statistics import (
 )
 
 __all__ = [
+    "BASELINE_METHODS",
     "FAILURE_CATEGORIES",
     "METHODS",
     "METHOD_LABELS",
     "RESULTS_SCHEMA_VERSION",
     "SCHEMA_VERSION",
+    "VIEW_METHODS",
     "BenchmarkConfig",
     "EpisodeRecord",
     "PolicyRunner",

@@ -14,7 +14,13 @@ import sys
 from dataclasses import fields, replace
 from pathlib import Path
 
-from lerobot_egoavflow.experiments.benchmark.config import METHODS, BenchmarkConfig, outputs_dir, quick_config
+from lerobot_egoavflow.experiments.benchmark.config import (
+    BASELINE_METHODS,
+    METHODS,
+    BenchmarkConfig,
+    outputs_dir,
+    quick_config,
+)
 from lerobot_egoavflow.experiments.benchmark.reports import markdown_tables
 from lerobot_egoavflow.experiments.benchmark.rollout import evaluation_threads
 from lerobot_egoavflow.experiments.benchmark.stages import run_benchmark
@@ -40,7 +46,29 @@ def build_parser() -> argparse.ArgumentParser:
         "and an episode's figures can differ in detail",
     )
     p.add_argument("--tasks", nargs="+", choices=TASK_NAMES, help=f"default: all ({' '.join(TASK_NAMES)})")
-    p.add_argument("--methods", nargs="+", choices=METHODS, help=f"default: {' '.join(METHODS)}")
+    p.add_argument("--methods", nargs="+", choices=METHODS, help=f"default: {' '.join(d.methods)}")
+    p.add_argument(
+        "--baselines",
+        action="store_true",
+        help=f"add the robot-policy baselines of section V-C ({' '.join(BASELINE_METHODS)}): LeRobot's "
+        "diffusion policy trained by lerobot-train on the same demonstrations, driven with EgoAVFlow's "
+        "view planning",
+    )
+    p.add_argument("--baseline-steps", type=int, help="the baselines' training steps (default: --steps)")
+    p.add_argument(
+        "--baseline-down-dims",
+        type=int,
+        nargs="+",
+        help=f"the baselines' U-Net widths (default {' '.join(map(str, d.baseline_down_dims))})",
+    )
+    p.add_argument(
+        "--baseline-image-size",
+        type=int,
+        nargs=2,
+        metavar=("H", "W"),
+        help="the image baseline's input size (default "
+        f"{' '.join(map(str, d.baseline_image_size))}; the env and demonstrations render 240 x 320)",
+    )
     p.add_argument("--demos", type=int, help=f"human demonstrations per task (default {d.n_demos})")
     p.add_argument("--preset", choices=["default", "small"], help=f"policy size (default {d.preset})")
     p.add_argument("--hidden-dim", type=int, help="override the preset's transformer width")
@@ -99,9 +127,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
     base = quick_config(tuple(args.tasks) if args.tasks else ("spray",)) if args.quick else BenchmarkConfig()
+    methods = tuple(args.methods) if args.methods else base.methods
+    if args.baselines:
+        methods += tuple(m for m in BASELINE_METHODS if m not in methods)
     overrides = {
         "tasks": tuple(args.tasks) if args.tasks else None,
-        "methods": tuple(args.methods) if args.methods else None,
+        "methods": methods,
+        "baseline_train_steps": args.baseline_steps,
+        "baseline_down_dims": tuple(args.baseline_down_dims) if args.baseline_down_dims else None,
+        "baseline_image_size": tuple(args.baseline_image_size) if args.baseline_image_size else None,
         "n_demos": args.demos,
         "preset": args.preset,
         "hidden_dim": args.hidden_dim,

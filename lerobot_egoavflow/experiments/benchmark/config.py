@@ -11,9 +11,33 @@ from pathlib import Path
 from lerobot_egoavflow.experiments.benchmark.records import write_json
 from lerobot_egoavflow.sim.tasks import TASK_NAMES
 
-METHODS = ("egoavflow", "hvi", "fixed")
-METHOD_LABELS = {"egoavflow": "EgoAVFlow", "hvi": "HVI", "fixed": "Best fixed view"}
-METHOD_VIEW_SAMPLING = {"egoavflow": "svdd", "hvi": "prior", "fixed": "prior"}  # the policy's view_sampling
+# The view strategies, all with EgoAVFlow's robot policy pi_r (Table I's upper part).
+VIEW_METHODS = ("egoavflow", "hvi", "fixed")
+# The robot-policy baselines of section V-C, all with EgoAVFlow's view planning (pi_v with SVDD): LeRobot's
+# diffusion policy trained on the same human demonstrations, on the egocentric images (Phantom /
+# AMPLIFY-style; the demonstration images show the human hand) or on the 3D flow points (EgoZero-style),
+# each with the proprioception.
+BASELINE_METHODS = ("image_diffusion", "points_diffusion")
+METHODS = VIEW_METHODS + BASELINE_METHODS
+METHOD_LABELS = {
+    "egoavflow": "EgoAVFlow",
+    "hvi": "HVI",
+    "fixed": "Best fixed view",
+    "image_diffusion": "Diffusion on images",
+    "points_diffusion": "Diffusion on 3D points",
+}
+# The policy's view_sampling per method (the baselines' camera follows EgoAVFlow's SVDD plan).
+METHOD_VIEW_SAMPLING = {
+    "egoavflow": "svdd",
+    "hvi": "prior",
+    "fixed": "prior",
+    "image_diffusion": "svdd",
+    "points_diffusion": "svdd",
+}
+# What each baseline's diffusion policy observes besides observation.state.
+BASELINE_INPUTS = {"image_diffusion": "images", "points_diffusion": "points"}
+# Rows of the success tables, top to bottom (the paper's order: baselines first, EgoAVFlow last).
+TABLE_ORDER = ("hvi", "fixed", "image_diffusion", "points_diffusion", "egoavflow")
 EVAL_SEED_BASE = 0  # evaluation episode seeds: 0, 1, ... (the same for every method)
 CALIBRATION_SEED_BASE = 1000  # best-fixed-view calibration seeds, disjoint from the evaluation seeds
 
@@ -23,7 +47,7 @@ class BenchmarkConfig:
     """Everything that decides a results folder's content (``config.json`` records it)."""
 
     tasks: tuple[str, ...] = TASK_NAMES  # tasks to run (paper: all four)
-    methods: tuple[str, ...] = METHODS  # view strategies to evaluate
+    methods: tuple[str, ...] = VIEW_METHODS  # methods to evaluate (BASELINE_METHODS with --baselines)
     n_demos: int = 150  # simulated egocentric human demonstrations per task (paper: 150)
     demo_seed: int = 0  # seed of the demonstrations
     preset: str = "default"  # policy size preset: "default" (paper size) or "small" (CPU)
@@ -36,6 +60,10 @@ class BenchmarkConfig:
     num_workers: int = 4  # lerobot-train data loader workers
     train_seed: int = 0  # lerobot-train seed
     device: str = "auto"  # "auto" (cuda if available), "cpu" or "cuda", for training and evaluation
+    # The robot-policy baselines (LeRobot's diffusion policy through lerobot-train; the rest as above):
+    baseline_train_steps: int | None = None  # their lerobot-train steps (None: train_steps)
+    baseline_down_dims: tuple[int, ...] = (256, 512, 1024)  # their U-Net widths (LeRobot: 512, 1024, 2048)
+    baseline_image_size: tuple[int, int] = (120, 160)  # images resized to (H, W) before the ResNet-18
     n_episodes: int = 25  # evaluation episodes per task and method (paper: 25)
     episode_length: int = 80  # control steps before an episode is cut (20 s at 4 Hz)
     start_pose: str = "demonstrations"  # WidowX start: nearest to a typical first hand pose, or "home"
@@ -65,11 +93,26 @@ class BenchmarkConfig:
             raise ValueError(
                 f"--view-prediction-type must be 'epsilon' or 'sample', got {self.view_prediction_type!r}"
             )
+        self.baseline_down_dims = tuple(int(d) for d in self.baseline_down_dims)
+        self.baseline_image_size = tuple(int(d) for d in self.baseline_image_size)
+        if self.baseline_train_steps is not None and self.baseline_train_steps < 1:
+            raise ValueError(f"--baseline-steps must be at least 1, got {self.baseline_train_steps}")
+        if not self.baseline_down_dims or min(self.baseline_down_dims) < 1:
+            raise ValueError(f"--baseline-down-dims must be positive widths, got {self.baseline_down_dims}")
+        if len(self.baseline_image_size) != 2 or min(self.baseline_image_size) < 8:
+            raise ValueError(
+                f"--baseline-image-size must be H W of at least 8, got {self.baseline_image_size}"
+            )
         for name in ("n_demos", "train_steps", "batch_size", "n_episodes", "episode_length", "n_calibration"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         if self.n_action_steps is not None and self.n_action_steps < 1:
             raise ValueError(f"--n-action-steps must be at least 1, got {self.n_action_steps}")
+
+    @property
+    def baselines(self) -> tuple[str, ...]:
+        """The robot-policy baselines among the methods."""
+        return tuple(m for m in self.methods if m in BASELINE_METHODS)
 
     @property
     def eval_seeds(self) -> list[int]:
@@ -126,6 +169,8 @@ def quick_config(tasks: tuple[str, ...] = ("spray",)) -> BenchmarkConfig:
         n_calibration=1,
         coverage_max_views=60,
         fit_samples=10,
+        baseline_down_dims=(16, 32),
+        baseline_image_size=(24, 32),
         quick=True,
     )
 

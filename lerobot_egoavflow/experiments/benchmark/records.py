@@ -14,10 +14,12 @@ import numpy as np
 
 # The version of the episode record; it changes whenever a field is added, removed or changes meaning.
 # 1: records without a ``schema_version`` (some lack the fields of RECORD_V1_LATER_FIELDS).
-# 2: ``schema_version`` written; every field of EpisodeRecord present.
-SCHEMA_VERSION = 2
-# The version of ``results.json``'s format, likewise.
-RESULTS_SCHEMA_VERSION = 1
+# 2: ``schema_version`` written; every field of EpisodeRecord but RECORD_V2_LATER_FIELDS present.
+# 3: ``success_object_seen`` added (the "object remains visible" criterion, occlusion counted).
+SCHEMA_VERSION = 3
+# The version of ``results.json``'s format, likewise (2: the one-point criterion's counts, intervals and
+# ratio, and per task the baselines' trained policies).
+RESULTS_SCHEMA_VERSION = 2
 
 FAILURE_CATEGORIES = ("grasp_failure", "out_of_view", "object_pose_failure")  # section V-D, chronological
 
@@ -44,11 +46,15 @@ class EpisodeRecord(TypedDict):
 
     schema_version: int  # SCHEMA_VERSION of the code that wrote it
     task: str
-    method: str  # "egoavflow", "hvi" or "fixed"
+    method: str  # one of config.METHODS: a view strategy or a robot-policy baseline
     seed: int  # the episode's seed (the same episode for every method)
     fixed_view: int | None  # the library view the camera was held at ("fixed" only)
     success: bool  # placed with the object in view throughout (the strict criterion)
     success_in_image: bool | None  # placed with the object inside the image throughout, occlusion ignored
+    # Placed with at least one of the object's query points visible (inside the image, unoccluded) at
+    # every step: the paper's "the object remains visible throughout the episode" read literally
+    # (None: written before it was logged).
+    success_object_seen: bool | None
     task_achieved: bool | None  # placed, whatever the visibility
     failure: str  # one of FAILURE_CATEGORIES, or "none"
     steps: int  # control steps run
@@ -77,6 +83,8 @@ RECORD_V1_LATER_FIELDS: dict[str, Any] = {
     "oracle_tracking": False,  # evaluated before the option existed: the policy's own tracking
     "torch_threads": None,
 }
+# Fields added in version 3, and what an older record says for them ("not logged").
+RECORD_V2_LATER_FIELDS: dict[str, Any] = {"success_object_seen": None}
 
 
 def upgrade_record(raw: dict, where: str) -> EpisodeRecord:
@@ -93,6 +101,10 @@ def upgrade_record(raw: dict, where: str) -> EpisodeRecord:
         # In the order the current code writes: a whole version-1 record upgrades to the same line.
         record = {"schema_version": SCHEMA_VERSION, **raw}
         for field, value in RECORD_V1_LATER_FIELDS.items():
+            record.setdefault(field, value)
+    if version <= 2:
+        record["schema_version"] = SCHEMA_VERSION
+        for field, value in RECORD_V2_LATER_FIELDS.items():
             record.setdefault(field, value)
     missing = [k for k in EpisodeRecord.__required_keys__ if k not in record]
     if missing:

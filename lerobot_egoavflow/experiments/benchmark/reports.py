@@ -10,13 +10,20 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_egoavflow.experiments.benchmark.config import EVAL_SEED_BASE, METHOD_LABELS
+from lerobot_egoavflow.experiments.benchmark.config import EVAL_SEED_BASE, METHOD_LABELS, TABLE_ORDER
 from lerobot_egoavflow.experiments.benchmark.records import FAILURE_CATEGORIES, write_json
 
 FAILURE_LABELS = {
     "grasp_failure": "Grasping failure",
     "out_of_view": "Out-of-viewpoint",
     "object_pose_failure": "Object pose failure",
+}
+METHOD_COLOURS = {
+    "egoavflow": "#FBD35A",
+    "hvi": "#7F9FC0",
+    "fixed": "#9A9A9A",
+    "image_diffusion": "#C9856B",
+    "points_diffusion": "#8DB58A",
 }
 TASK_LABELS = {"spray": "Spray", "doll": "Doll", "toilet_paper": "Toilet Paper", "towel": "Towel"}
 
@@ -34,32 +41,18 @@ def markdown_tables(results: dict) -> str:
     head = "| Method | " + " | ".join(TASK_LABELS[t] for t in tasks) + " |\n"
     rule = "|---|" + "---|" * len(tasks) + "\n"
     lines = ["### Success (Table I)\n", head, rule]
-    for m in [m for m in ("hvi", "fixed", "egoavflow") if m in methods]:
-        cells = []
-        for t in tasks:
-            s = results["tasks"][t]["methods"][m]
-            cell = f"{s['successes']}/{s['episodes']}"
-            cells.append(f"**{cell}**" if m == "egoavflow" else cell)
-        label = f"**{METHOD_LABELS[m]}**" if m == "egoavflow" else METHOD_LABELS[m]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |\n")
-    if "egoavflow" in methods and len(methods) > 1:
-        ratios = [_fmt_ratio(results["tasks"][t]["ratio_to_second_best"]) for t in tasks]
-        lines.append("| ratio to second best | " + " | ".join(f"({r})" for r in ratios) + " |\n")
+    lines += _success_rows(results, "successes", "ratio_to_second_best", bold=True)
     lines += [
         "\n### Success with the object inside the image (the paper's wording, occlusion ignored)\n",
         head,
         rule,
+        *_success_rows(results, "successes_in_image", "ratio_to_second_best_in_image"),
+        "\n### Success with at least one object point visible at every step (the paper's \"the object "
+        'remains visible throughout", occlusion counted)\n',
+        head,
+        rule,
+        *_success_rows(results, "successes_object_seen", "ratio_to_second_best_object_seen"),
     ]
-    for m in [m for m in ("hvi", "fixed", "egoavflow") if m in methods]:
-        cells = []
-        for t in tasks:
-            s = results["tasks"][t]["methods"][m]
-            n = s.get("successes_in_image")
-            cells.append("n/a" if n is None else f"{n}/{s['episodes']}")
-        lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(cells) + " |\n")
-    if "egoavflow" in methods and len(methods) > 1:
-        ratios = [_fmt_ratio(results["tasks"][t].get("ratio_to_second_best_in_image")) for t in tasks]
-        lines.append("| ratio to second best | " + " | ".join(f"({r})" for r in ratios) + " |\n")
     lines += [
         "\n### Object placed, visibility aside (and the share of steps with the object in view)\n",
         head,
@@ -82,15 +75,18 @@ def markdown_tables(results: dict) -> str:
     lines += paired_table(results)
     lines += [
         "\n### Failure breakdown (all tasks; section V-D)\n",
-        "| Method | episodes | success | "
+        "| Method | episodes | success | in the image | one point seen | "
         + " | ".join(FAILURE_LABELS[c] for c in FAILURE_CATEGORIES)
         + " |\n",
-        "|---|---|---|" + "---|" * len(FAILURE_CATEGORIES) + "\n",
+        "|---|---|---|---|---|" + "---|" * len(FAILURE_CATEGORIES) + "\n",
     ]
     for m in methods:
         o = results["overall"][m]
+        other = [o.get(k) for k in ("successes_in_image", "successes_object_seen")]
         lines.append(
             f"| {METHOD_LABELS[m]} | {o['episodes']} | {o['successes']} | "
+            + " | ".join("n/a" if n is None else str(n) for n in other)
+            + " | "
             + " | ".join(str(o["failures"][c]) for c in FAILURE_CATEGORIES)
             + " |\n"
         )
@@ -146,6 +142,26 @@ def markdown_tables(results: dict) -> str:
     return "".join(lines)
 
 
+def _success_rows(results: dict, key: str, ratio_key: str, bold: bool = False) -> list[str]:
+    """One row per method of a success table (successes by the criterion ``key``, "n/a" where the
+    records predate it), then EgoAVFlow's ratio to the second best by the same criterion."""
+    tasks, methods = list(results["tasks"]), results["config"]["methods"]
+    lines = []
+    for m in [m for m in TABLE_ORDER if m in methods]:
+        cells = []
+        for t in tasks:
+            s = results["tasks"][t]["methods"][m]
+            n = s.get(key)
+            cell = "n/a" if n is None else f"{n}/{s['episodes']}"
+            cells.append(f"**{cell}**" if bold and m == "egoavflow" else cell)
+        label = f"**{METHOD_LABELS[m]}**" if bold and m == "egoavflow" else METHOD_LABELS[m]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |\n")
+    if "egoavflow" in methods and len(methods) > 1:
+        ratios = [_fmt_ratio(results["tasks"][t].get(ratio_key)) for t in tasks]
+        lines.append("| ratio to second best | " + " | ".join(f"({r})" for r in ratios) + " |\n")
+    return lines
+
+
 def _pct_interval(ci: list | tuple | None) -> str:
     return "n/a" if ci is None else f"{100 * ci[0]:.0f}-{100 * ci[1]:.0f} %"
 
@@ -161,14 +177,15 @@ def _discordant(c: dict | None) -> str:
 def _paired_rows(rows: list[tuple[str, str, dict]]) -> list[str]:
     """One Markdown row per (task, what is compared against, :func:`compare_methods`'s result)."""
     lines = [
-        "| Task | against | pairs | success | success in the image | placed | grasp failure "
-        "| R_vis difference |\n",
-        "|---|---|---|---|---|---|---|---|\n",
+        "| Task | against | pairs | success | success in the image | success, one point seen | placed "
+        "| grasp failure | R_vis difference |\n",
+        "|---|---|---|---|---|---|---|---|---|\n",
     ]
     for task, against, c in rows:
         d = c["r_vis"]
         diff = "n/a" if d["mean"] is None else f"{d['mean']:+.3f} ± {d['se']:.3f} (p {_p(d['p_value'])})"
-        cells = [_discordant(c.get(k)) for k in ("success", "success_in_image", "placed", "grasp_failure")]
+        outcomes = ("success", "success_in_image", "success_object_seen", "placed", "grasp_failure")
+        cells = [_discordant(c.get(k)) for k in outcomes]
         lines.append(f"| {task} | {against} | {c['pairs']} | " + " | ".join(cells) + f" | {diff} |\n")
     return lines
 
@@ -207,13 +224,14 @@ def paired_table(results: dict) -> list[str]:
         return []
     head = "| Method | " + " | ".join(TASK_LABELS[t] for t in results["tasks"]) + " |\n"
     lines += [
-        "\n### Success rates with 95 % Wilson intervals (strict; in the image)\n",
+        "\n### Success rates with 95 % Wilson intervals (strict; in the image; one point seen)\n",
         head,
         "|---|" + "---|" * len(results["tasks"]) + "\n",
     ]
     for m in results["config"]["methods"]:
+        keys = ("success_ci95", "success_in_image_ci95", "success_object_seen_ci95")
         cells = [
-            f"{_pct_interval(s.get('success_ci95'))}; {_pct_interval(s.get('success_in_image_ci95'))}"
+            "; ".join(_pct_interval(s.get(k)) for k in keys)
             for s in (results["tasks"][t]["methods"][m] for t in results["tasks"])
         ]
         lines.append(f"| {METHOD_LABELS[m]} | " + " | ".join(cells) + " |\n")
@@ -287,7 +305,7 @@ def plot_r_vis(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks, methods = list(results["tasks"]), results["config"]["methods"]
-    colours = {"egoavflow": "#FBD35A", "hvi": "#7F9FC0", "fixed": "#9A9A9A"}
+    colours = METHOD_COLOURS
     width = 0.8 / len(methods)
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks), 3.4), constrained_layout=True)
     for i, m in enumerate(methods):
@@ -326,7 +344,7 @@ def plot_failures(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     methods = results["config"]["methods"]
-    colours = {"egoavflow": "#FBD35A", "hvi": "#7F9FC0", "fixed": "#9A9A9A"}
+    colours = METHOD_COLOURS
     fig, ax = plt.subplots(figsize=(6.5, 3.2), constrained_layout=True)
     y = np.arange(len(FAILURE_CATEGORIES))
     left = np.zeros(len(FAILURE_CATEGORIES))

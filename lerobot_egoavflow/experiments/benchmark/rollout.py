@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_egoavflow.experiments.benchmark.config import METHOD_VIEW_SAMPLING, METHODS
+from lerobot_egoavflow.experiments.benchmark.config import BASELINE_METHODS, METHOD_VIEW_SAMPLING, METHODS
 from lerobot_egoavflow.experiments.benchmark.records import SCHEMA_VERSION, EpisodeRecord
 
 
@@ -68,6 +68,7 @@ class PolicyRunner:
     def _batch(self, obs: dict) -> dict:
         from lerobot.envs.utils import preprocess_observation
 
+        obs = {k: v for k, v in obs.items() if k != "pixels"}  # the image baseline's; pi_r reads none
         if self.oracle_tracking:
             obs = {**obs, "flow": self.env.perfect_flow_observation()}
 
@@ -82,12 +83,15 @@ class PolicyRunner:
         return self.preprocessor(batch)
 
     def run_episode(
-        self, seed: int, method: str, fixed_view: int | None = None, on_step=None
+        self, seed: int, method: str, fixed_view: int | None = None, on_step=None, robot_policy=None
     ) -> EpisodeRecord:
         """One seeded episode; returns its record (see :func:`episode_record`).
 
         ``on_step(t, obs, info, plan, replanned)`` is called after reset (``t = 0``, ``info`` of the
-        reset) and after every step.
+        reset) and after every step. A robot-policy baseline (``method`` in ``BASELINE_METHODS``) needs
+        ``robot_policy``, an object with ``reset()`` and ``gripper_target(obs) -> (10,)``
+        (:class:`~lerobot_egoavflow.experiments.benchmark.baselines.DiffusionRobotPolicy`): its target
+        replaces pi_r's, the camera follows this policy's plan as for ``egoavflow``.
         """
         import torch
         from lerobot.utils.constants import ACTION
@@ -100,6 +104,10 @@ class PolicyRunner:
             raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
         if method == "fixed" and fixed_view is None:
             raise ValueError("method 'fixed' needs fixed_view (a library view index)")
+        if (method in BASELINE_METHODS) != (robot_policy is not None):
+            raise ValueError(
+                f"method {method!r}: a robot_policy is needed by, and only by, {list(BASELINE_METHODS)}"
+            )
         policy.config.view_sampling = METHOD_VIEW_SAMPLING[method]
         options, fixed_cam9 = {}, None
         if method == "fixed":
@@ -107,6 +115,8 @@ class PolicyRunner:
             fixed_cam9 = camera_pose9_from_transform(T_MARKER_WORLD @ env.library.T_world_cam[fixed_view])
         torch.manual_seed(seed)
         policy.reset()
+        if robot_policy is not None:
+            robot_policy.reset()
         t0 = time.perf_counter()
         obs, info = env.reset(seed=seed, options=options)
         if on_step is not None:
@@ -125,6 +135,8 @@ class PolicyRunner:
             a = action[0].detach().cpu().numpy().astype(np.float64)
             if fixed_cam9 is not None:
                 a[10:19] = fixed_cam9
+            if robot_policy is not None:
+                a[:10] = robot_policy.gripper_target(obs)
             obs, _, terminated, truncated, info = env.step(a)
             steps.append(step_record(env, info, plan, t - chunk_start))
             replans[-1].setdefault("_steps", []).append(steps[-1])
@@ -194,6 +206,7 @@ def episode_record(task, method, seed, info, steps, replans, wall_s, fixed_view)
         errors = [s["flow_error_m"] for s in chunk if "flow_error_m" in s]
         rp["flow_error_m"] = float(np.mean(errors)) if errors else None
     n = max(len(steps), 1)
+    visible_points = [s["sight"][SIGHT_CATEGORIES.index("visible")] for s in steps]
     sight = np.sum([s["sight"] for s in steps], axis=0) if steps else np.zeros(len(SIGHT_CATEGORIES))
     return {
         "schema_version": SCHEMA_VERSION,
@@ -203,6 +216,7 @@ def episode_record(task, method, seed, info, steps, replans, wall_s, fixed_view)
         "fixed_view": fixed_view,
         "success": bool(info["is_success"]),
         "success_in_image": bool(info["is_success_in_image"]),  # the paper's wording, occlusion ignored
+        "success_object_seen": object_seen_success(bool(info["task_achieved"]), visible_points),
         "task_achieved": bool(info["task_achieved"]),  # placed, whatever the visibility
         "failure": str(info["failure"]),
         "steps": len(steps),
@@ -216,6 +230,13 @@ def episode_record(task, method, seed, info, steps, replans, wall_s, fixed_view)
         "replans": replans,
         "wall_s": wall_s,
     }
+
+
+def object_seen_success(task_achieved: bool, visible_points_per_step: list[int]) -> bool:
+    """The paper's "the object remains visible throughout the episode" read literally: placed, and at
+    every step at least one of the object's query points visible (inside the image and unoccluded),
+    with no share of the points required (the strict criterion asks for ``min_visible_fraction``)."""
+    return bool(task_achieved and all(k > 0 for k in visible_points_per_step))
 
 
 def training_fit(runner: PolicyRunner, dataset_root: Path, repo_id: str, max_samples: int = 100) -> dict:

@@ -13,6 +13,7 @@ import numpy as np
 
 from lerobot_egoavflow import lerobot_compat
 from lerobot_egoavflow.experiments.benchmark.config import (
+    BASELINE_INPUTS,
     METHOD_LABELS,
     METHOD_VIEW_SAMPLING,
     BenchmarkConfig,
@@ -87,6 +88,39 @@ def stage_dataset(task: str, task_dir: Path, raw: Path, state: TaskState) -> Pat
     return root
 
 
+def stage_image_dataset(task: str, task_dir: Path, raw: Path, state: TaskState) -> Path:
+    """Stage 2b, for the image baseline only: the demonstrations converted once more with the colour
+    video (H.264, which encodes faster than LeRobot's AV1), into ``dataset_images/``."""
+    root = task_dir / "dataset_images"
+    if state.done("dataset_images"):
+        return root
+    from lerobot_egoavflow.conversion.dataset_writer import convert_raw_dir
+
+    t0 = time.perf_counter()
+    report = convert_raw_dir(
+        raw, f"egoavflow/sim_{task}_images", root, video=True, vcodec="h264", resume=True, progress=False
+    )
+    if not report.written:
+        raise RuntimeError(f"{raw}: no demonstration could be converted: {report.failures}")
+    state.mark("dataset_images", {"episodes": len(report.episodes), "wall_s": time.perf_counter() - t0})
+    return root
+
+
+def stage_baseline_dataset(
+    task: str, task_dir: Path, method: str, source: Path, source_repo_id: str, state: TaskState
+) -> tuple[Path, str]:
+    """Stage 2c: a baseline's training set (:func:`.baselines.baseline_dataset`), ``dataset_<method>/``."""
+    from lerobot_egoavflow.experiments.benchmark.baselines import baseline_dataset
+
+    root, repo_id = task_dir / f"dataset_{method}", f"egoavflow/sim_{task}_{method}"
+    key = f"dataset_{method}"
+    if not state.done(key):
+        t0 = time.perf_counter()
+        shapes = baseline_dataset(source, source_repo_id, root, repo_id, BASELINE_INPUTS[method])
+        state.mark(key, {"features": shapes, "wall_s": time.perf_counter() - t0})
+    return root, repo_id
+
+
 def _last_step(train_dir: Path) -> int:
     """The training step of lerobot-train's last checkpoint in ``train_dir`` (0 before the first)."""
     return lerobot_compat.last_training_step(train_dir)
@@ -158,6 +192,71 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
             "wall_s": time.perf_counter() - t0,
         },
     )
+    return model
+
+
+def stage_baseline_train(
+    task_dir: Path,
+    method: str,
+    dataset: Path,
+    repo_id: str,
+    egoavflow_model: Path,
+    config: BenchmarkConfig,
+    state: TaskState,
+) -> Path:
+    """Stage 3b: a baseline's ``lerobot-train --policy.type=diffusion``
+    (:func:`.baselines.diffusion_train_args`: the observation history and executed steps of the trained
+    EgoAVFlow policy), resumable as stage 3."""
+    from lerobot_egoavflow.experiments.benchmark.baselines import diffusion_train_args
+    from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+
+    key, train_dir = f"train_{method}", task_dir / f"train_{method}"
+    model = trained_policy_dir(train_dir)
+    if state.done(key):
+        return model
+    log = task_dir / f"train_{method}.log"
+    steps = config.baseline_train_steps or config.train_steps
+    t0 = time.perf_counter()
+    done = _last_step(train_dir)
+    if done >= steps:
+        pass
+    elif done > 0:
+        cmd = [
+            console_script("lerobot-train"),
+            f"--config_path={model / 'train_config.json'}",
+            "--resume=true",
+        ]
+        run_logged([*cmd, f"--steps={steps}"], log, append=True)
+    else:
+        shutil.rmtree(train_dir, ignore_errors=True)
+        ego = EgoAVFlowConfig.from_pretrained(egoavflow_model)
+        cmd = [
+            console_script("lerobot-train"),
+            *diffusion_train_args(
+                dataset,
+                repo_id,
+                train_dir,
+                inputs=BASELINE_INPUTS[method],
+                n_obs_steps=ego.n_obs_steps,
+                n_action_steps=ego.n_action_steps,
+                down_dims=config.baseline_down_dims,
+                image_size=config.baseline_image_size,
+                device=config.resolved_device(),
+            ),
+            f"--steps={steps}",
+            f"--save_freq={max(1, min(steps, 1000))}",
+            f"--batch_size={config.batch_size}",
+            f"--num_workers={config.num_workers}",
+            "--env_eval_freq=0",
+            f"--log_freq={max(1, min(200, steps // 10))}",
+            f"--seed={config.train_seed}",
+            "--wandb.enable=false",
+            f"--policy.scheduler_warmup_steps={warmup_steps(steps)}",
+        ]
+        run_logged(cmd, log, append=True)
+    if _last_step(train_dir) < steps:
+        raise RuntimeError(f"{log}: lerobot-train stopped at step {_last_step(train_dir)} of {steps}")
+    state.mark(key, {"steps": steps, "checkpoint": str(model), "wall_s": time.perf_counter() - t0})
     return model
 
 
@@ -239,10 +338,15 @@ def stage_fit(
 
 
 def stage_eval(
-    runner: PolicyRunner, task_dir: Path, method: str, config: BenchmarkConfig, fixed_view: int
+    runner: PolicyRunner,
+    task_dir: Path,
+    method: str,
+    config: BenchmarkConfig,
+    fixed_view: int,
+    robot_policy=None,
 ) -> list[EpisodeRecord]:
     """Stage 4 for one method: the seeded episodes not yet in ``eval/<method>.jsonl`` (or the
-    variant's ``eval_<variant>/``)."""
+    variant's ``eval_<variant>/``); ``robot_policy`` is a baseline's (:meth:`PolicyRunner.run_episode`)."""
     from tqdm import tqdm
 
     path = eval_dir(task_dir, config) / f"{method}.jsonl"
@@ -253,7 +357,9 @@ def stage_eval(
     done = {r["seed"] for r in records}
     todo = [s for s in config.eval_seeds if s not in done]
     for seed in tqdm(todo, desc=f"{runner.env.task} {METHOD_LABELS[method]}", leave=False):
-        rec = runner.run_episode(seed, method, fixed_view if method == "fixed" else None)
+        rec = runner.run_episode(
+            seed, method, fixed_view if method == "fixed" else None, robot_policy=robot_policy
+        )
         append_record(path, rec)
         records.append(rec)
     return sorted(records, key=lambda r: r["seed"])
@@ -280,6 +386,17 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
         log = task_dir / "train.log"
         say(f"[{task}] 3/5 lerobot-train ({config.preset} preset, {config.train_steps} steps, log {log})")
         model = stage_train(task, task_dir, dataset, config, state)
+        baseline_models = {}
+        for m in config.baselines:
+            say(f"[{task}] 3/5 lerobot-train --policy.type=diffusion for {METHOD_LABELS[m]}")
+            source, source_repo = dataset, f"egoavflow/sim_{task}"
+            if BASELINE_INPUTS[m] == "images":
+                source, source_repo = (
+                    stage_image_dataset(task, task_dir, raw, state),
+                    f"egoavflow/sim_{task}_images",
+                )
+            root, repo_id = stage_baseline_dataset(task, task_dir, m, source, source_repo, state)
+            baseline_models[m] = stage_baseline_train(task_dir, m, root, repo_id, model, config, state)
         # The coverage demonstration and the calibration run whole episodes of the env's default length.
         env = EgoAVFlowEnv(task, pixels=False)
         say(f"[{task}] 4/5 coverage of fixed views and the best fixed view")
@@ -298,22 +415,40 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
         fit = stage_fit(runner, task, dataset, config, state)
         method_results, records = {}, {}
         for m in config.methods:
-            records[m] = stage_eval(runner, task_dir, m, config, fixed["view"])
+            robot_policy, method_runner = None, runner
+            if m in baseline_models:
+                from lerobot_egoavflow.experiments.benchmark.baselines import DiffusionRobotPolicy
+
+                robot_policy = DiffusionRobotPolicy(baseline_models[m], device, config.n_action_steps)
+                if robot_policy.uses_images:  # the same episodes, rendered (ray casting: slower steps)
+                    method_runner = PolicyRunner(
+                        model,
+                        EgoAVFlowEnv(
+                            task, pixels=True, episode_length=config.episode_length, wx_start_pose=start
+                        ),
+                        device=device,
+                        n_action_steps=config.n_action_steps,
+                        oracle_tracking=config.oracle_tracking,
+                    )
+            records[m] = stage_eval(method_runner, task_dir, m, config, fixed["view"], robot_policy)
             method_results[m] = summarize_method(records[m])
             all_records.setdefault(m, []).extend(records[m])
         successes = {m: r["successes"] for m, r in method_results.items()}
         in_image = {m: r["successes_in_image"] for m, r in method_results.items()}
+        seen = {m: r["successes_object_seen"] for m, r in method_results.items()}
         tasks[task] = {
             "coverage": coverage_summary,
             "coverage_png": f"{task}/coverage.png",
             "coverage_npz": f"{task}/coverage.npz",
             "best_fixed_view": fixed,
             "stages": {k: v for k, v in state.data.items() if k not in ("fixed_view", "fit", "start_pose")},
+            "baselines": {m: str(p) for m, p in baseline_models.items()},
             "start_pose": state.data.get("start_pose"),
             "fit": fit,
             "methods": method_results,
             "ratio_to_second_best": success_ratio(successes),
             "ratio_to_second_best_in_image": (None if None in in_image.values() else success_ratio(in_image)),
+            "ratio_to_second_best_object_seen": None if None in seen.values() else success_ratio(seen),
             "paired": paired_comparisons(records),
             # An evaluation variant against the folder's own evaluation of the same methods.
             "paired_with_main": variant_against_main(task_dir, records) if config.variant else None,

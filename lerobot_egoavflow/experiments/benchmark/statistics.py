@@ -49,6 +49,7 @@ def summarize_method(records: list[EpisodeRecord]) -> dict:
         if records and all(r.get("success_in_image") is not None for r in records)
         else None
     )
+    seen = count_logged(records, "success_object_seen")
     out = {
         "episodes": n,
         "successes": successes,
@@ -56,6 +57,9 @@ def summarize_method(records: list[EpisodeRecord]) -> dict:
         "success_ci95": wilson_interval(successes, n),
         "successes_in_image": in_image,
         "success_in_image_ci95": None if in_image is None else wilson_interval(in_image, n),
+        # Placed with at least one object point visible at every step (None: not logged).
+        "successes_object_seen": seen,
+        "success_object_seen_ci95": None if seen is None else wilson_interval(seen, n),
         "r_vis_mean": r_vis,
         "r_vis_se": r_vis_se,
         "min_visible_fraction_mean": mean_of([r["min_visible_fraction"] for r in records]),
@@ -93,6 +97,14 @@ def summarize_method(records: list[EpisodeRecord]) -> dict:
             ),
         }
     return out
+
+
+def count_logged(records: list[EpisodeRecord], field: str) -> int | None:
+    """How many records have ``field`` true; None when any record lacks it (written before it was
+    logged), so that "not logged" never counts as 0."""
+    if not records or any(r.get(field) is None for r in records):
+        return None
+    return int(sum(bool(r[field]) for r in records))
 
 
 def sight_shares(records: list[EpisodeRecord]) -> dict[str, float] | None:
@@ -153,6 +165,11 @@ def aggregate(tasks: dict[str, dict], methods: tuple[str, ...]) -> dict:
                 if any(p.get("successes_in_image") is None for p in per)
                 else sum(p["successes_in_image"] for p in per)
             ),
+            "successes_object_seen": (
+                None
+                if not per or any(p.get("successes_object_seen") is None for p in per)
+                else sum(p["successes_object_seen"] for p in per)
+            ),
             "failures": {c: sum(p["failures"][c] for p in per) for c in FAILURE_CATEGORIES},
             "r_vis_mean_of_tasks": float(np.mean([p["r_vis_mean"] for p in per])) if per else None,
         }
@@ -198,6 +215,7 @@ def paired_difference(a: Sequence[float], b: Sequence[float]) -> dict:
 OUTCOMES = {
     "success": lambda r: r["success"],
     "success_in_image": lambda r: r.get("success_in_image"),
+    "success_object_seen": lambda r: r.get("success_object_seen"),
     "placed": lambda r: r.get("task_achieved"),
     "grasp_failure": lambda r: r["failure"] == "grasp_failure",
 }
