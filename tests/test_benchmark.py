@@ -759,7 +759,7 @@ def test_baseline_rollout_replaying_the_oracle_reaches_the_oracles_success(quick
     from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
     from lerobot_egoavflow.sim.oracle import ScriptedOracle
 
-    seed, length = 3, 60
+    seed, length = 1, 70  # the oracle places the object at step 60
     oracle_env = EgoAVFlowEnv(TASK, pixels=False, episode_length=length)
     oracle = ScriptedOracle(oracle_env, camera=0)
     oracle_env.reset(seed=seed, options=oracle.reset_options())

@@ -121,10 +121,10 @@ def diffusion_train_args(
         f"--policy.n_action_steps={n_action_steps}",
         f"--policy.drop_n_last_frames={horizon - n_action_steps - n_obs_steps + 1}",
         f"--policy.down_dims=[{','.join(map(str, down_dims))}]",
+        "--policy.pretrained_backbone_weights=null",
     ]
     if inputs == "images":
         args += [
-            "--policy.pretrained_backbone_weights=null",
             "--policy.use_group_norm=true",
             f"--policy.resize_shape=[{image_size[0]},{image_size[1]}]",
             "--policy.crop_ratio=0.95",  # LeRobot's random-crop augmentation, 95 % of each side

@@ -10,7 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_egoavflow.experiments.benchmark.config import EVAL_SEED_BASE, METHOD_LABELS, TABLE_ORDER
+from lerobot_egoavflow.experiments.benchmark.config import (
+    BASELINE_METHODS,
+    EVAL_SEED_BASE,
+    METHOD_LABELS,
+    TABLE_ORDER,
+)
 from lerobot_egoavflow.experiments.benchmark.records import FAILURE_CATEGORIES, write_json
 
 FAILURE_LABELS = {
@@ -274,16 +279,23 @@ def sight_table(results: dict) -> list[str]:
 def timing_table(results: dict) -> str:
     """Wall time of each stage per task (this run's, summed over resumes where a stage was redone)."""
     methods = results["config"]["methods"]
+    baselines = [m for m in methods if m in BASELINE_METHODS]
     lines = [
         "\n### Wall time per stage (minutes)\n",
         "| Task | demos | conversion | training | "
+        + "".join(f"{METHOD_LABELS[m]}: data + training | " for m in baselines)
         + " | ".join(f"eval {METHOD_LABELS[m]}" for m in methods)
         + " |\n",
-        "|---|---|---|---|" + "---|" * len(methods) + "\n",
+        "|---|---|---|---|" + "---|" * (len(baselines) + len(methods)) + "\n",
     ]
     for t, task in results["tasks"].items():
         stages = task["stages"]
         cells = [_minutes(stages.get(k, {}).get("wall_s")) for k in ("demos", "dataset", "train")]
+        for m in baselines:
+            # The image baseline's share includes the conversion with video.
+            keys = [f"dataset_{m}", f"train_{m}"] + (["dataset_images"] if m == "image_diffusion" else [])
+            times = [stages[k]["wall_s"] for k in keys if "wall_s" in stages.get(k, {})]
+            cells.append(_minutes(sum(times) if times else None))
         cells += [_minutes(task["methods"][m].get("wall_s")) for m in methods]
         lines.append(f"| {TASK_LABELS[t]} | " + " | ".join(cells) + " |\n")
     return "".join(lines)
