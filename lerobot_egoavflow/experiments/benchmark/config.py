@@ -62,7 +62,8 @@ class BenchmarkConfig:
     device: str = "auto"  # "auto" (cuda if available), "cpu" or "cuda", for training and evaluation
     # The robot-policy baselines (LeRobot's diffusion policy through lerobot-train; the rest as above):
     baseline_train_steps: int | None = None  # their lerobot-train steps (None: train_steps)
-    baseline_down_dims: tuple[int, ...] = (256, 512, 1024)  # their U-Net widths (LeRobot: 512, 1024, 2048)
+    # Their U-Net widths (LeRobot: 512, 1024, 2048): about the parameters of the small preset 128 wide.
+    baseline_down_dims: tuple[int, ...] = (64, 128, 256)
     baseline_image_size: tuple[int, int] = (120, 160)  # images resized to (H, W) before the ResNet-18
     n_episodes: int = 25  # evaluation episodes per task and method (paper: 25)
     episode_length: int = 80  # control steps before an episode is cut (20 s at 4 Hz)
