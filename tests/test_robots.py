@@ -126,6 +126,53 @@ def test_widowx_ai_meshes_are_the_vendor_stls(widowx_ai):
     assert WIDOWX_AI.model_files()[0] == WIDOWX_AI.mjcf_path and len(WIDOWX_AI.model_files()) > 10
 
 
+@pytest.fixture(scope="module")
+def widowx_ai_planning() -> RobotKinematics:
+    return RobotKinematics(WIDOWX_AI, mesh="planning")
+
+
+@pytest.mark.parametrize("cfg", [WIDOWX_250S, Z1_D435], ids=lambda c: c.name)
+def test_planning_mesh_of_box_and_cylinder_arms_is_their_visual_mesh(cfg):
+    """URDF boxes and cylinders are cheap already: kept exactly (a saved policy's reward is unchanged)."""
+    visual, planning = RobotKinematics(cfg), RobotKinematics(cfg, mesh="planning")
+    np.testing.assert_array_equal(planning.faces, visual.faces)
+    np.testing.assert_array_equal(planning.link_vertices, visual.link_vertices)
+    with pytest.raises(ValueError, match="mesh must be one of"):
+        RobotKinematics(cfg, mesh="decimated")
+
+
+def test_widowx_ai_planning_mesh_covers_every_stl_and_is_cheap(widowx_ai, widowx_ai_planning):
+    """Every vertex of every STL visual lies inside its convex cover (so every surface point does),
+    with under a twentieth of the triangles."""
+    from lerobot_egoavflow.robots.planning_mesh import convex_cover, inside_cover
+
+    cfg = widowx_ai_planning.planning_mesh_config
+    for (link, stl), (cover_link, cover) in zip(
+        widowx_ai.primitive_meshes, widowx_ai_planning.primitive_meshes, strict=True
+    ):
+        assert link == cover_link
+        if len(stl.faces) <= cfg.max_exact_faces:
+            assert cover is stl or len(cover.faces) == len(stl.faces)  # the camera housing box
+            continue
+        pieces = convex_cover(stl, cfg)
+        assert inside_cover(stl.vertices, pieces, cfg.tolerance_m).all(), link
+        # The triangle mesh of the pieces is the same polytopes: its vertices lie on their planes.
+        assert inside_cover(cover.vertices, pieces, 1e-6).all(), link
+    assert len(widowx_ai_planning.faces) * 20 < len(widowx_ai.faces)
+
+
+def test_widowx_ai_planning_mesh_blocks_every_ray_the_stls_block(widowx_ai, widowx_ai_planning):
+    """Rays from cameras around the posed arm: none the STL meshes block passes the planning mesh,
+    and at least 99 % of all rays agree (measured 99.5 %, benchmarks/bench_reward.py --arm-mesh)."""
+    from lerobot_egoavflow.robots.planning_mesh import ray_agreement
+
+    rng = np.random.default_rng(3)
+    q = widowx_ai.random_joints(3, rng, margin=0.2)
+    stats = ray_agreement(widowx_ai, widowx_ai_planning, q, rng, cameras_per_pose=2)
+    assert stats["missed"] == 0 and stats["rays_hit"] > 1000
+    assert stats["agreement"] >= 0.99
+
+
 def test_z1_camera_at_home_matches_hand_derivation():
     """Compose the table's joints by hand (independent of any URDF parser) and compare."""
     q1, q2, q3, q4, q5, q6 = Z1_D435.home_qpos

@@ -34,7 +34,8 @@ class ViewPlanner:
     Args:
         camera: intrinsics the reward projects with and the depth frames are fused with.
         reward_config: the reward's parameters (read at every replan: a change takes effect there).
-        robot: ``RobotConfig`` name of the arm whose posed mesh occludes the query points.
+        robot: ``RobotConfig`` name of the arm whose posed mesh occludes the query points (its
+            conservative planning mesh, :mod:`lerobot_egoavflow.robots.planning_mesh`).
         T_marker_robot_base: 4x4 robot base pose; None takes the ``RobotConfig``'s.
         use_robot_mesh: add the arm, posed by IK along the predicted gripper poses, to the occluders.
         scene_mesh_path: mesh file of the static scene (marker frame), loaded on first use.
@@ -45,7 +46,7 @@ class ViewPlanner:
         self,
         camera: PinholeCamera,
         reward_config: RewardConfig,
-        robot: str = "wx250s",
+        robot: str = "widowx_ai",
         T_marker_robot_base: Any | None = None,
         use_robot_mesh: bool = True,
         scene_mesh_path: str | None = None,
@@ -127,8 +128,11 @@ class ViewPlanner:
         from lerobot_egoavflow.robots import RobotKinematics, get_robot_config
 
         robot = get_robot_config(self.robot)
-        if self._kinematics is None:
-            self._kinematics = RobotKinematics(robot)
+        if self._kinematics is None or self._kinematics.config != robot:
+            # The planning mesh: the visuals' convex cover, never smaller than them and a few thousand
+            # triangles where the vendor's STL meshes have tens of thousands (the BVH is rebuilt per replan).
+            self._kinematics = RobotKinematics(robot, mesh="planning")
+            self._ik_warm_start = []
         T_marker_base = (
             np.asarray(self.T_marker_robot_base, dtype=np.float64)
             if self.T_marker_robot_base is not None

@@ -4,7 +4,8 @@ Built on pytorch-kinematics (FK of the whole URDF tree, Jacobian-based ``PseudoI
 numpy float64 in and out so callers never see torch. The posed mesh is the robot's URDF visuals
 (boxes and cylinders, or the vendor's STL meshes), meshed once, then posed for a batch of
 configurations by one FK call and one einsum: the visibility reward ray-casts it once per replan
-for the 24 predicted poses.
+for the 24 predicted poses, as the conservative planning mesh (``mesh="planning"``,
+:mod:`lerobot_egoavflow.robots.planning_mesh`) where the visuals are detailed meshes.
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ from scipy.spatial.transform import Rotation
 
 from lerobot_egoavflow.geometry import make_transform, rotation_angle
 from lerobot_egoavflow.robots.config import RobotConfig
+from lerobot_egoavflow.robots.planning_mesh import PlanningMeshConfig, planning_mesh
+
+# The meshes RobotKinematics can pose: the URDF visuals as they are, or the planning cover of them.
+MESH_KINDS = ("visual", "planning")
 
 
 @dataclass(frozen=True)
@@ -127,8 +132,20 @@ class RobotKinematics:
         ik_config: IKConfig | None = None,
         cylinder_sections: int = 16,
         num_threads: int | None = 1,
+        mesh: str = "visual",
+        planning_mesh_config: PlanningMeshConfig | None = None,
     ) -> None:
-        """``num_threads``: torch intra-op threads while computing FK / IK (see :func:`torch_threads`)."""
+        """``num_threads``: torch intra-op threads while computing FK / IK (see :func:`torch_threads`).
+
+        ``mesh``: what ``posed_vertices`` / ``faces`` describe: ``"visual"``, the URDF visuals as they
+        are (the vendor's STL meshes included); ``"planning"``, each visual with more than
+        ``planning_mesh_config.max_exact_faces`` triangles replaced by its conservative convex cover
+        (:func:`~lerobot_egoavflow.robots.planning_mesh.planning_mesh`), for ray casting per replan.
+        """
+        if mesh not in MESH_KINDS:
+            raise ValueError(f"{config.name}: mesh must be one of {MESH_KINDS}, got {mesh!r}")
+        self.mesh_kind = mesh
+        self.planning_mesh_config = planning_mesh_config or PlanningMeshConfig()
         self.config = config
         self.num_threads = num_threads
         self.dtype = dtype
@@ -420,7 +437,8 @@ class RobotKinematics:
 
     # ------------------------------------------------------------------ posed meshes
     def _build_link_meshes(self, sections: int) -> None:
-        """Mesh every visual (box, cylinder, mesh file) once in its link's frame."""
+        """Mesh every visual (box, cylinder, mesh file) once in its link's frame (for ``mesh="planning"``
+        its cover, about a second for the WidowX AI's STL visuals)."""
         vertices, faces, vertex_link, face_link = [], [], [], []
         self._primitives: list[tuple[str, trimesh.Trimesh]] = []
         n_vertices = 0
@@ -441,6 +459,8 @@ class RobotKinematics:
                         "visual; only boxes, cylinders and mesh files are supported"
                     )
                 mesh.apply_transform(_origin_transform(visual.origin))
+                if self.mesh_kind == "planning":
+                    mesh = planning_mesh(mesh, self.planning_mesh_config)
                 self._primitives.append((link.name, mesh))
                 v_link = np.asarray(mesh.vertices)
                 vertices.append(v_link)
@@ -455,7 +475,8 @@ class RobotKinematics:
 
     @property
     def primitive_meshes(self) -> list[tuple[str, trimesh.Trimesh]]:
-        """Each visual (box, cylinder, mesh file) as ``(link name, mesh in its link's frame)``, URDF order."""
+        """Each visual (box, cylinder, mesh file; with ``mesh="planning"`` its cover) as
+        ``(link name, mesh in its link's frame)``, URDF order."""
         return self._primitives
 
     @property

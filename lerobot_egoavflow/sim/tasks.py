@@ -16,7 +16,7 @@ complementary sets of viewpoints (the paper's point: no fixed camera keeps the o
 | spray | spray bottle | shelf (left) | crate (right) |
 | doll | doll | drawer (right) | shelf (left) |
 | toilet_paper | toilet paper roll | crate (left) | shelf (right) |
-| towel | folded towel | shelf (right) | drawer (left) |
+| towel | folded towel | shelf (far right) | drawer (left) |
 
 A camera that sees under a shelf is low; one that sees into a crate or drawer is high; the moving
 camera has to go from one to the other while the arm carries the object. The arm itself and the
@@ -42,8 +42,12 @@ from lerobot_egoavflow.sim.scene import Fixture, Geom, ObjectModel
 
 TASK_NAMES = ("spray", "doll", "toilet_paper", "towel")
 
-# Fixture sites (world x, y), beside the board, about halfway between the two arms.
-_SITES = {"left": (-0.22, -0.2), "right": (0.38, -0.2)}
+# Fixture sites (world x, y), beside the board, about halfway between the two arms. "far_right" lies
+# 3 cm farther out and 7 cm farther from the WidowX than "right": the towel's grasp, 3.5 cm above the
+# table, needs the arm stretched further than the taller objects' (at "right" its wrist pitch
+# ``joint_3`` hits its +pi/2 limit on a quarter of the start jitter's extremes; here IK reaches the
+# grasp and the goal over all of them, tests/test_sim_oracle.py).
+_SITES = {"left": (-0.22, -0.2), "right": (0.38, -0.2), "far_right": (0.41, -0.27)}
 _WOOD = (0.55, 0.38, 0.24, 1.0)
 _PANEL = (0.85, 0.83, 0.78, 1.0)
 _CRATE = (0.25, 0.45, 0.35, 1.0)
@@ -288,7 +292,7 @@ _TASKS = {
     "towel": (
         "put the towel from the shelf into the drawer",
         _towel,
-        ("shelf", "right", {"clearance": 0.04}),
+        ("shelf", "far_right", {"clearance": 0.04}),
         ("drawer", "left"),
     ),
 }

@@ -117,7 +117,7 @@ class EgoAVFlowConfig(PreTrainedConfig):
     camera_source: str = "default: RealSense D435 colour"  # where the camera above came from
 
     # Scene for the visibility reward.
-    robot: str = "wx250s"  # manipulation arm whose posed mesh occludes query points (RobotConfig name)
+    robot: str = "widowx_ai"  # manipulation arm whose planning mesh occludes query points (RobotConfig name)
     T_marker_robot_base: list[list[float]] | None = None  # 4x4 robot base pose; None: the RobotConfig's
     use_robot_mesh: bool = True  # add the arm, posed by IK along the predicted actions, to the occluders
     scene_mesh_path: str | None = None  # mesh of the static scene (marker frame); None: TSDF or none
