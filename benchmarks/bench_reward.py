@@ -6,9 +6,14 @@
    scene and robot meshes at every horizon step and a Python loop over candidates and points, one
    ray at a time (target >= 20x faster).
 3. TSDF integration frames / s for 640x480 depth (reported; the paper runs nvblox on a GPU).
+With ``--arm-mesh``, also the WidowX AI's planning mesh (``RobotKinematics(..., mesh="planning")``)
+   against its full STL mesh and the WidowX 250's boxes: the cost of one replan's robot part (pose
+   24 configurations, build the reward's robot BVH, one reward call) as ratios, and how often the
+   planning mesh and the STLs agree on a ray (cameras around random arm poses) and on the reward's
+   segments.
 
 Run: ``python benchmarks/bench_reward.py [--repeats 200] [--threads 1] [--skip-loop] [--stages]
-[--spread 0.3]``. ``--stages`` adds where the reward call's time goes, stage by stage (its module
+[--spread 0.3] [--arm-mesh]``. ``--stages`` adds where the reward call's time goes, stage by stage (its module
 functions wrapped with ``time.perf_counter``); ``--spread`` scatters the candidates so that most look
 away (the throughput still counts every segment test, traced or not).
 """
@@ -213,6 +218,64 @@ def public_code_loop(camera, config, scene, robot_tv3, robot_f3, q, T_all) -> np
     return visible
 
 
+def arm_mesh_comparison(args, scene, q, gripper, v) -> None:
+    """``--arm-mesh``: replan cost and ray agreement of the WidowX AI's planning mesh (module docstring)."""
+    from lerobot_egoavflow.robots import WIDOWX_250S, WIDOWX_AI, RobotKinematics
+    from lerobot_egoavflow.robots.planning_mesh import ray_agreement
+
+    rng = np.random.default_rng(7)
+    T = q.shape[0]
+    T_marker_base = make_transform(np.eye(3), np.array([0.0, -0.35, 0.0]))
+    variants = {
+        "WidowX 250 boxes": RobotKinematics(WIDOWX_250S),
+        "WidowX AI full STL": RobotKinematics(WIDOWX_AI),
+        "WidowX AI planning": RobotKinematics(WIDOWX_AI, mesh="planning"),
+    }
+    config = RewardConfig(n_perturb=args.perturb, num_threads=args.threads)
+    times, visibility = {}, {}
+    for name, kin in variants.items():
+        q0, q1 = kin.random_joints(2, np.random.default_rng(0), margin=0.5)
+        q_path = q0 + np.linspace(0.0, 1.0, T)[:, None] * (q1 - q0)
+        reward = VisibilityReward(D435_COLOR, config)
+        reward.prepare(q, gripper, kin.posed_vertices(q_path, T_marker_base), kin.faces, scene)  # scene BVH
+
+        def replan(kin=kin, q_path=q_path, reward=reward):
+            reward.prepare(q, gripper, kin.posed_vertices(q_path, T_marker_base), kin.faces, scene)
+            reward(v)
+
+        times[name] = best_of(replan, 3 if "full" in name else 10)
+        visibility[name] = reward.visibility(
+            perturb_camera_poses(camera_pose9_to_transform(v), reward._dpos, reward._dR)
+        )
+    base = times["WidowX 250 boxes"]
+    print(
+        f"\n(arm mesh) robot part of one replan (pose {T} configurations, robot BVH, one reward call), "
+        "medians:"
+    )
+    for name, kin in variants.items():
+        print(
+            f"    {name:20s} {len(kin.faces):6d} faces per pose  {times[name] * 1e3:8.1f} ms  "
+            f"= {times[name] / base:6.1f}x the WidowX 250's, "
+            f"{times[name] / times['WidowX AI full STL']:.3f}x the full STL's"
+        )
+    full, planning = variants["WidowX AI full STL"], variants["WidowX AI planning"]
+    q_rays = full.random_joints(args.arm_poses, rng, margin=0.2)
+    stats = ray_agreement(full, planning, q_rays, rng, cameras_per_pose=5)
+    print(
+        f"    camera rays around {args.arm_poses} random arm poses x 5 cameras ({stats['rays']} rays, "
+        f"{stats['rays_hit']} blocked by the STLs): agreement {stats['agreement']:.2%}, silhouette IoU "
+        f"{stats['iou']:.3f}; STL-blocked rays the planning mesh lets through {stats['missed']}; extra "
+        f"blocked rays {stats['extra']} ({stats['extra'] / max(stats['rays_hit'], 1):.1%} of the STLs')"
+    )
+    agree = visibility["WidowX AI full STL"] == visibility["WidowX AI planning"]
+    print(
+        f"    the reward's {agree.size} segments on the same arm path: visibility agrees on "
+        f"{agree.mean():.2%} (visible with the STLs, hidden by the planning mesh: "
+        f"{int((visibility['WidowX AI full STL'] & ~visibility['WidowX AI planning']).sum())}; the "
+        f"reverse: {int((~visibility['WidowX AI full STL'] & visibility['WidowX AI planning']).sum())})"
+    )
+
+
 def main():
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -225,6 +288,10 @@ def main():
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--skip-loop", action="store_true", help="skip the (slow) public-code-structure loop")
     parser.add_argument("--stages", action="store_true", help="time the reward call's stages")
+    parser.add_argument(
+        "--arm-mesh", action="store_true", help="the WidowX AI's planning mesh against its STLs"
+    )
+    parser.add_argument("--arm-poses", type=int, default=20, help="random arm poses for --arm-mesh's rays")
     parser.add_argument(
         "--spread",
         type=float,
@@ -303,6 +370,9 @@ def main():
             f"(visibility identical: {bool(np.array_equal(ref, vis))})"
         )
         print(f"    speed-up of the batched reward: {t_loop / t_reward:.0f}x (target >= 20x)")
+
+    if args.arm_mesh:
+        arm_mesh_comparison(args, scene, q, gripper, v)
 
     camera = D435_COLOR
     volume = TSDFVolume(voxel_size=0.01, bounds_min=(-0.5, -0.4, -0.05), bounds_max=(0.5, 0.4, 0.45))
