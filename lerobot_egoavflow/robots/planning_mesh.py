@@ -22,14 +22,17 @@ from __future__ import annotations
 import hashlib
 import itertools
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 
-if TYPE_CHECKING:
-    from lerobot_egoavflow.robots.kinematics import RobotKinematics
+
+class PosesMeshes(Protocol):
+    """What :func:`ray_agreement` compares: a ``RobotKinematics`` (of either mesh kind)."""
+
+    def posed_mesh(self, q_bd: np.ndarray) -> list[trimesh.Trimesh]: ...
 
 
 @dataclass(frozen=True)
@@ -174,8 +177,8 @@ def _look_at_rays(
 
 
 def ray_agreement(
-    reference: RobotKinematics,
-    candidate: RobotKinematics,
+    reference: PosesMeshes,
+    candidate: PosesMeshes,
     q_bd: np.ndarray,
     rng: np.random.Generator,
     cameras_per_pose: int = 5,

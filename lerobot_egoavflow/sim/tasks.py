@@ -43,11 +43,11 @@ from lerobot_egoavflow.sim.scene import Fixture, Geom, ObjectModel
 TASK_NAMES = ("spray", "doll", "toilet_paper", "towel")
 
 # Fixture sites (world x, y), beside the board, about halfway between the two arms. "far_right" lies
-# 3 cm farther out and 7 cm farther from the WidowX than "right": the towel's grasp, 3.5 cm above the
-# table, needs the arm stretched further than the taller objects' (at "right" its wrist pitch
-# ``joint_3`` hits its +pi/2 limit on a quarter of the start jitter's extremes; here IK reaches the
-# grasp and the goal over all of them, tests/test_sim_oracle.py).
-_SITES = {"left": (-0.22, -0.2), "right": (0.38, -0.2), "far_right": (0.41, -0.27)}
+# 6 cm farther out than "right": the towel's grasp, 3.5 cm above the table, needs the WidowX AI
+# stretched further than the taller objects' (at "right" its wrist pitch ``joint_3`` hits its +pi/2
+# limit on a quarter of the start jitter's extremes; here IK reaches the grasp and the goal over all
+# of them with 0.05 rad to spare, tests/test_sim_oracle.py).
+_SITES = {"left": (-0.22, -0.2), "right": (0.38, -0.2), "far_right": (0.44, -0.2)}
 _WOOD = (0.55, 0.38, 0.24, 1.0)
 _PANEL = (0.85, 0.83, 0.78, 1.0)
 _CRATE = (0.25, 0.45, 0.35, 1.0)
