@@ -492,3 +492,17 @@ def test_view_planner_scores_as_one_visibility_reward_per_element_and_keeps_the_
     config.lambda_close = 0.9  # a changed parameter makes new rewards
     planner.reward(q_btn3, gripper_bt10)
     assert planner._rewards[0].config.lambda_close == 0.9
+
+
+def test_the_reward_poses_the_widowx_ai_unless_a_checkpoint_names_its_arm():
+    """New policies cast against the paper's arm; a saved checkpoint keeps the arm it was trained with."""
+    from checkpoint_fixture import FIXTURE_DIR
+    from lerobot.configs import PreTrainedConfig
+    from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+
+    from lerobot_egoavflow.planning.view_planner import ViewPlanner
+    from lerobot_egoavflow.robots import DEFAULT_MANIPULATION_ARM
+
+    assert EgoAVFlowConfig().robot == DEFAULT_MANIPULATION_ARM == "widowx_ai"
+    assert ViewPlanner(CAMERA, RewardConfig()).robot == "widowx_ai"
+    assert PreTrainedConfig.from_pretrained(FIXTURE_DIR).robot == "wx250s"
