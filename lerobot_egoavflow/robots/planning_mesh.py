@@ -26,6 +26,7 @@ from typing import Protocol
 
 import numpy as np
 import trimesh
+from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 
 
@@ -106,16 +107,14 @@ def convex_cover(
     pieces = []
     for points in _slab_points(vertices, np.asarray(mesh.edges_unique), config.slab_m):
         if len(points) < 4 or np.linalg.matrix_rank(points - points.mean(axis=0), tol=1e-9) < 3:
-            continue  # a flat or empty part (a slab the surface only grazes): the neighbours hold it
+            continue  # a slab the surface only touches at a cut plane: the neighbour holds those points
         pieces.append(_reduced_hull(points, config.n_planes))
     return pieces
 
 
 def _piece_mesh(normals: np.ndarray, offsets: np.ndarray) -> trimesh.Trimesh:
-    # Any point strictly inside: the centroid of the box's corners clipped by the planes would do; the
-    # Chebyshev centre is the robust choice (the deepest point), from a small linear programme.
-    from scipy.optimize import linprog
-
+    # Qhull's halfspace intersection needs a point strictly inside: the Chebyshev centre (the point
+    # deepest inside, a small linear programme).
     norm = np.linalg.norm(normals, axis=1)
     res = linprog(
         c=[0.0, 0.0, 0.0, -1.0],
