@@ -315,18 +315,17 @@ def test_flow_and_view_models_see_ground_truth_actions_while_training(monkeypatc
     policy = EgoAVFlowPolicy(cfg)
     batch = training_batch(cfg)
     seen = {}
-    for name in ("flow", "view"):
-        model = policy.models[name]
-        original = model.loss
+    original = policy.models.losses  # the three models' losses in one batched pass
 
-        def spy(x0, conditions, valid=None, _name=name, _original=original):
-            seen[_name] = conditions["action"]
-            return _original(x0, conditions, valid)
+    def spy(x0, conditions, valid):
+        seen.update(conditions)
+        return original(x0, conditions, valid)
 
-        monkeypatch.setattr(model, "loss", spy)
+    monkeypatch.setattr(policy.models, "losses", spy)
     policy.forward(batch)
-    torch.testing.assert_close(seen["flow"], batch[ACTION][..., :10])
-    torch.testing.assert_close(seen["view"], batch[ACTION][..., :10])
+    assert [k for k in policy.models["flow"].net.condition_shapes] == ["flow", "proprio", "view", "action"]
+    assert "action" in policy.models["view"].net.condition_shapes
+    torch.testing.assert_close(seen["action"], batch[ACTION][..., :10])
 
 
 def test_ema_follows_diffusers_decay_schedule():

@@ -1,5 +1,6 @@
-"""What the training step computes: the reference loss, gradients and actions of saved checkpoints' layout,
-and bf16 autocast against fp32 on the same batch."""
+"""What the training step computes: the reference loss, gradients and actions of saved checkpoints' layout
+(one transformer per model, converted on load into the stacked one), the stacked transformer against
+each model's own, and bf16 autocast against fp32 on the same batch."""
 
 from __future__ import annotations
 
@@ -10,6 +11,9 @@ import pytest
 import torch
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig, EgoAVFlowPolicy
+from lerobot_egoavflow.policies.egoavflow.flow_model import FlowModel
+from lerobot_egoavflow.policies.egoavflow.robot_policy import RobotPolicy
+from lerobot_egoavflow.policies.egoavflow.view_policy import ViewPolicy
 
 from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
 
@@ -65,14 +69,32 @@ def reference_policy() -> EgoAVFlowPolicy:
     return policy
 
 
+def saved_layout(policy: EgoAVFlowPolicy, tensors: dict[str, torch.Tensor] | None = None) -> dict:
+    """The policy's weights (or ``tensors`` named like its parameters, e.g. gradients) in the saved
+    checkpoints' layout, one transformer per model, through the policy's own converter."""
+    models = policy.models
+    if tensors is not None:
+        stacked = {
+            k.removeprefix("models.net."): v for k, v in tensors.items() if k.startswith("models.net.")
+        }
+        states = models.net.member_states(stacked)
+        return {f"models.{n}.net.{k}": v for n, state in states.items() for k, v in state.items()}
+    return {f"models.{k}": v for k, v in models.member_state_dict().items()}
+
+
 def test_the_saved_layout_loads_into_every_parameter(reference_policy):
-    """Every parameter of the policy is filled by a checkpoint of the saved layout (none left at init)."""
+    """Every parameter of the policy is filled by a checkpoint of the saved layout (none left at init),
+    and converting back gives that checkpoint's tensors."""
     state = reference_state_dict()
-    loaded = reference_policy.state_dict()
-    keys = [k for k in loaded if k.startswith("models.")]
-    assert sorted(keys) == sorted(state), "the state-dict layout of saved checkpoints changed"
-    for key in keys:
-        assert torch.equal(loaded[key], state[key]), key
+    assert not any(k.startswith("models.") for k in reference_policy.models.members.state_dict())
+    back = saved_layout(reference_policy)
+    assert sorted(back) == sorted(state), "a weight of the saved layout is not converted"
+    for key in back:
+        assert torch.equal(back[key], state[key]), key
+    # Every stacked parameter is filled: its numel equals that of the saved tensors it holds.
+    assert sum(p.numel() for p in reference_policy.models.parameters()) == sum(
+        v.numel() for v in state.values()
+    )
 
 
 def test_training_loss_and_gradients_match_the_reference(reference_policy):
@@ -88,9 +110,9 @@ def test_training_loss_and_gradients_match_the_reference(reference_policy):
     assert loss.item() == pytest.approx(expected["loss"], abs=1e-5)
     for key in ("loss_robot", "loss_flow", "loss_view"):
         assert info[key] == pytest.approx(expected[key], abs=1e-5), key
-    params = dict(reference_policy.named_parameters())
+    grads = saved_layout(reference_policy, {k: p.grad for k, p in reference_policy.named_parameters()})
     for key in GRAD_KEYS:
-        assert params[key].grad.norm().item() == pytest.approx(expected[f"grad:{key}"], rel=1e-4), key
+        assert grads[key].norm().item() == pytest.approx(expected[f"grad:{key}"], rel=1e-4), key
 
 
 def test_sampled_actions_match_the_reference(reference_policy):
@@ -128,3 +150,40 @@ def test_bf16_autocast_follows_fp32_on_a_fixed_batch(reference_policy):
         assert info16[key] == pytest.approx(info32[key], rel=2e-3), (key, info16[key], info32[key])
     assert torch.nn.functional.cosine_similarity(grad16, grad32, dim=0) > 0.999
     assert not torch.equal(grad16, grad32)  # autocast did run in bf16
+
+
+def test_stacked_transformer_computes_each_members_network():
+    """One batched pass of the stacked members (and each member alone, with its conditions encoded once)
+    gives what each member's own ``DiffusionTransformer`` gives with the same weights."""
+    from lerobot_egoavflow.policies.egoavflow.diffusion_transformer import StackedDiffusionTransformer
+
+    policy = tiny_policy()
+    torch.manual_seed(0)
+    nets = {}
+    for name, cls in (("robot", RobotPolicy), ("flow", FlowModel), ("view", ViewPolicy)):
+        nets[name] = cls(policy.config, N_POINTS).net.eval()
+        with torch.no_grad():
+            for p in nets[name].parameters():  # the zero-initialised output layer would hide differences
+                p.normal_(0.0, 0.2)
+    stacked = StackedDiffusionTransformer(nets).eval()
+    B, T = 4, policy.config.horizon
+    g = torch.Generator().manual_seed(5)
+    conditions = {k: torch.randn(B, n, d, generator=g) for k, (n, d) in stacked.condition_shapes.items()}
+    samples = [torch.randn(B, T, net.out.out_features, generator=g) for net in nets.values()]
+    timesteps = [torch.randint(0, 100, (B,), generator=g) for _ in nets]
+    with torch.no_grad():
+        expected = [
+            net(x, t, {k: conditions[k] for k in net.condition_shapes})
+            for net, x, t in zip(nets.values(), samples, timesteps, strict=True)
+        ]
+        for got, want in zip(stacked(samples, timesteps, conditions), expected, strict=True):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        for j, name in enumerate(nets):
+            own = {k: conditions[k] for k in nets[name].condition_shapes}
+            kv = stacked.encode_conditions(own, slice(j, j + 1))
+            got = stacked([samples[j]], [timesteps[j]], None, kv, slice(j, j + 1))[0]
+            torch.testing.assert_close(got, expected[j], rtol=1e-5, atol=1e-5)
+    back = stacked.member_states()
+    for name, net in nets.items():
+        assert back[name].keys() == net.state_dict().keys()
+        assert all(torch.equal(v, back[name][k]) for k, v in net.state_dict().items())

@@ -45,6 +45,7 @@ from lerobot_egoavflow.geometry.pose_vector import (
 from lerobot_egoavflow.planning.view_planner import ViewPlanner, ViewScore
 
 from .configuration_egoavflow import EgoAVFlowConfig
+from .diffusion_transformer import ConditionalDiffusion, MemberNet, StackedDiffusionTransformer
 from .flow_model import FlowModel
 from .processor_egoavflow import egoavflow_normalization_stats
 from .robot_policy import RobotPolicy
@@ -116,6 +117,91 @@ def _ema_decay_fn(power: float, max_decay: float) -> Callable[[list[Tensor], lis
     return update
 
 
+class EgoAVFlowModels(nn.Module):
+    """pi_r, f and pi_v (``models["robot"]``, ``["flow"]``, ``["view"]``) on one
+    :class:`StackedDiffusionTransformer` that holds the three transformers' weights.
+
+    Training runs the three in one batched pass (:meth:`losses`); sampling runs each on its own, as its
+    :class:`ConditionalDiffusion`. Checkpoints with one transformer per model (keys
+    ``robot.net.blocks.0.self_attn.to_q.weight``, ...) are converted when they are loaded.
+    """
+
+    def __init__(self, config: EgoAVFlowConfig, n_points: int):
+        super().__init__()
+        # Built as three models first, so the initial weights are drawn as for three separate models.
+        members: dict[str, ConditionalDiffusion] = {
+            "robot": RobotPolicy(config, n_points),
+            "flow": FlowModel(config, n_points),
+            "view": ViewPolicy(config, n_points),
+        }
+        self.net = StackedDiffusionTransformer({name: model.net for name, model in members.items()})
+        for index, model in enumerate(members.values()):
+            model.share_net(MemberNet(self.net, index))
+        self.members = nn.ModuleDict(members)
+
+    def __getitem__(self, name: str) -> ConditionalDiffusion:
+        return self.members[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.members)
+
+    def __len__(self) -> int:
+        return len(self.members)
+
+    def keys(self) -> Any:
+        return self.members.keys()
+
+    def values(self) -> Any:
+        return self.members.values()
+
+    def items(self) -> Any:
+        return self.members.items()
+
+    def losses(
+        self, x0: dict[str, Tensor], conditions: dict[str, Tensor], valid: dict[str, Tensor | None]
+    ) -> dict[str, Tensor]:
+        """Each model's DDPM loss per sample ``(B,)`` (what its ``loss`` gives), from one batched pass.
+
+        ``x0[name]`` is the model's clean sequence, ``conditions`` every condition group once (the
+        models read the same flow, proprioception, viewpoint and action tensors), ``valid[name]`` its
+        loss mask. Noise and timesteps are drawn model after model, as three ``loss`` calls draw them.
+        """
+        drawn = {name: model.training_sample(x0[name]) for name, model in self.members.items()}
+        predictions = self.net([d[0] for d in drawn.values()], [d[1] for d in drawn.values()], conditions)
+        return {
+            name: ConditionalDiffusion.masked_error(prediction, drawn[name][2], valid[name])
+            for name, prediction in zip(self.members, predictions, strict=True)
+        }
+
+    def member_state_dict(self) -> dict[str, Tensor]:
+        """This module's weights in the layout of one transformer per model (``robot.net....``)."""
+        return {
+            f"{name}.net.{key}": value
+            for name, state in self.net.member_states().items()
+            for key, value in state.items()
+        }
+
+    def _load_from_state_dict(
+        self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any
+    ) -> None:
+        """Convert the weights of a checkpoint with one transformer per model, then load as usual."""
+        old = [
+            k for k in state_dict if k.startswith(prefix) and k[len(prefix) :].split(".", 2)[1:2] == ["net"]
+        ]
+        old = [k for k in old if k[len(prefix) :].split(".", 1)[0] in self.members]
+        if old:
+            states: dict[str, dict[str, Tensor]] = {name: {} for name in self.members}
+            for key in old:
+                name, rest = key[len(prefix) :].split(".net.", 1)
+                states[name][rest] = state_dict.pop(key)
+            missing = [name for name, state in states.items() if not state]
+            if missing:
+                raise ValueError(f"EgoAVFlowModels: the checkpoint holds no weights for {missing}")
+            for key, value in self.net.stack_states(states).items():
+                state_dict[f"{prefix}net.{key}"] = value
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
 class EgoAVFlowPolicy(PreTrainedPolicy):
     """The three EgoAVFlow diffusion transformers as one LeRobot policy.
 
@@ -141,9 +227,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         n = config.n_points
-        self.models = nn.ModuleDict(
-            {"robot": RobotPolicy(config, n), "flow": FlowModel(config, n), "view": ViewPolicy(config, n)}
-        )
+        self.models = EgoAVFlowModels(config, n)
         self.ema: AveragedModel | None = None
         if config.use_ema:
             self.ema = AveragedModel(
@@ -229,22 +313,21 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             if f"{FLOW}_is_pad" in batch:
                 valid_flow = ~batch[f"{FLOW}_is_pad"][:, h : h + T]
 
-        robot, flow_model, view_policy = self.models["robot"], self.models["flow"], self.models["view"]
         # Training forwards draw their noise from the policy's own seed and step (exact resume);
         # evaluation forwards from the global stream.
         noise = self._training_noise(action.device) if self.training else contextlib.nullcontext()
         with noise:
-            loss_robot = robot.loss(
-                gripper - gripper_offset[:, None], RobotPolicy.conditions(flow, state), valid_action
-            )
-            loss_flow = flow_model.loss(
-                FlowModel.to_sequence(future_flow),
+            losses = self.models.losses(
+                {
+                    "robot": gripper - gripper_offset[:, None],
+                    "flow": FlowModel.to_sequence(future_flow),
+                    "view": camera - camera_offset[:, None],
+                },
+                # f's conditions hold every group pi_r and pi_v read (the same tensors).
                 FlowModel.conditions(flow, state, view, gripper),
-                valid_flow,
+                {"robot": valid_action, "flow": valid_flow, "view": valid_action},
             )
-            loss_view = view_policy.loss(
-                camera - camera_offset[:, None], ViewPolicy.conditions(flow, view, gripper), valid_action
-            )
+        loss_robot, loss_flow, loss_view = losses["robot"], losses["flow"], losses["view"]
         loss = loss_robot + loss_flow + loss_view
         # One device-to-host copy for the three logged figures (each .item() waits for the device).
         means = torch.stack([loss_robot.mean(), loss_flow.mean(), loss_view.mean()]).detach().tolist()
