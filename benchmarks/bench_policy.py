@@ -6,7 +6,9 @@ Figures, all measured in this run on the same synthetic data (``tests/policy_dat
    policy (state + flow as its environment state, no images) with U-Net widths picked to match the
    parameter count, each with its FLOPs per sample (``FlopCounterMode``, forward + backward), its
    achieved FLOP/s, and the fp32 GEMM rate of its own matrix-product shapes run alone (the arithmetic
-   ceiling); ratios EgoAVFlow / diffusion; on CUDA also with bf16 autocast (``--policy.use_amp``);
+   ceiling); ratios EgoAVFlow / diffusion, and EgoAVFlow's step against the same three models run as
+   three separate transformers (one per model, the same weights and loss: what the stacked
+   transformer replaced); on CUDA also with bf16 autocast (``--policy.use_amp``);
    ``--profile``: a step's time per sub-model and per op class (torch.profiler);
 2. data-loader samples/s for the EgoAVFlow training dataset without video, with a 640 x 480 video
    (as ``lerobot-train`` builds it: no frame decoded), and LeRobot's plain dataset on the video
@@ -43,7 +45,12 @@ from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+from lerobot_egoavflow.policies.egoavflow.flow_model import FlowModel
+from lerobot_egoavflow.policies.egoavflow.modeling_egoavflow import _ema_decay_fn
+from lerobot_egoavflow.policies.egoavflow.robot_policy import RobotPolicy
+from lerobot_egoavflow.policies.egoavflow.view_policy import ViewPolicy
 from policy_dataset import make_policy_dataset
+from torch.optim.swa_utils import AveragedModel
 
 from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
 
@@ -159,6 +166,43 @@ def interleaved_rates(
     return best
 
 
+class PerModelPolicy(torch.nn.Module):
+    """EgoAVFlow's training step with one transformer per model, run one after the other: the same
+    weights (converted from ``policy``), losses, optimiser and EMA as the policy's stacked step."""
+
+    def __init__(self, policy):
+        super().__init__()
+        cfg = self.config = policy.config
+        n = cfg.n_points
+        self.models = torch.nn.ModuleDict(
+            {"robot": RobotPolicy(cfg, n), "flow": FlowModel(cfg, n), "view": ViewPolicy(cfg, n)}
+        )
+        self.models.load_state_dict(policy.models.member_state_dict())
+        self.models.to(next(policy.parameters()).device)
+        self.ema = AveragedModel(
+            self.models, multi_avg_fn=_ema_decay_fn(cfg.ema_power, cfg.ema_max_decay), use_buffers=False
+        )
+        self.ema.requires_grad_(False)
+
+    def get_optim_params(self):
+        return self.models.parameters()
+
+    def update(self) -> None:
+        self.ema.update_parameters(self.models)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
+        h, T = self.config.n_obs_steps, self.config.horizon
+        state, flow, view = batch[STATE][:, :h], batch[FLOW][:, :h], batch[CAMERA_POSE][:, :h]
+        gripper, camera = batch[ACTION][..., :10], batch[ACTION][..., 10:]
+        conditions = FlowModel.conditions(flow, state, view, gripper)
+        x0 = {"robot": gripper, "flow": FlowModel.to_sequence(batch[FLOW][:, h : h + T]), "view": camera}
+        loss = sum(
+            model.loss(x0[name], {k: conditions[k] for k in model.net.condition_shapes})
+            for name, model in self.models.items()
+        )
+        return loss.mean(), {}
+
+
 def diffusion_like(cfg: EgoAVFlowConfig, target_params: int, device: str) -> DiffusionPolicy:
     """LeRobot's diffusion policy on state + flow with the U-Net width closest to ``target_params``."""
     from lerobot.configs import FeatureType, PolicyFeature
@@ -200,7 +244,12 @@ def training_pair(bank, dataset_meta, preset: str, batch_size: int, device: str,
         ACTION: batch[ACTION],
         "action_is_pad": torch.zeros(batch[ACTION].shape[:2], dtype=torch.bool, device=device),
     }
-    return Trainer(policy, batch, device, amp), Trainer(baseline, dbatch, device, amp)
+    per_model = PerModelPolicy(policy)
+    return (
+        Trainer(policy, batch, device, amp),
+        Trainer(baseline, dbatch, device, amp),
+        Trainer(per_model, batch, device, amp),
+    )
 
 
 def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, rounds: int = 3) -> None:
@@ -214,7 +263,7 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
         "and convolutions replayed alone, fp32, timed in the same interleaved rounds"
     )
     for preset, batch_size, steps in presets:
-        ours, theirs = training_pair(bank, dataset_meta, preset, batch_size, device, amp)
+        ours, theirs, per_model = training_pair(bank, dataset_meta, preset, batch_size, device, amp)
         figures, runs, repeats = {}, {}, {}
         for name, trainer in (("egoavflow", ours), ("diffusion", theirs)):
             flops, calls = trainer.flops_and_gemms()
@@ -222,6 +271,7 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
             figures[name] = {"flops": flops, "gemm_flops": gemm_flops, "params": n_params(trainer.policy)}
             runs[name], runs[f"{name} GEMM"] = trainer.step, replay
             repeats[name] = repeats[f"{name} GEMM"] = steps
+        runs["per-model"], repeats["per-model"] = per_model.step, steps
         rates = interleaved_rates(runs, repeats, device, rounds)
         for name in ("egoavflow", "diffusion"):
             f = figures[name]
@@ -239,7 +289,11 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
             f"{preset:>8} ratios egoavflow / diffusion: steps/s {speed:.2f}, "
             f"FLOPs/sample {e['flops'] / d['flops']:.2f}, achieved FLOP/s {e['achieved'] / d['achieved']:.2f}"
         )
-        del ours, theirs
+        print(
+            f"{preset:>8} egoavflow's stacked step / one transformer per model: "
+            f"{rates['egoavflow'] / rates['per-model']:.2f}x the steps/s ({rates['per-model']:.2f} steps/s)"
+        )
+        del ours, theirs, per_model
 
 
 def profiled_step(trainer: Trainer) -> None:
@@ -263,25 +317,21 @@ def profile_training(bank, dataset_meta, device: str, presets) -> None:
     print("\n== profile of one training step (torch.profiler, self time per op class)")
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.startswith("cuda") else [])
     for preset, batch_size, _ in presets:
-        trainer, _ = training_pair(bank, dataset_meta, preset, batch_size, device, amp=False)
+        trainer, _, _ = training_pair(bank, dataset_meta, preset, batch_size, device, amp=False)
         policy = trainer.policy
-        original = {name: model.loss for name, model in policy.models.items()}
+        net = policy.models.net
+        original = net.forward
 
-        def labelled(name, loss):
-            def run(*args, **kwargs):
-                with record_function(f"model:{name}"):
-                    return loss(*args, **kwargs)
+        def labelled(*args, _original=original, **kwargs):
+            with record_function("model:stacked pi_r + f + pi_v"):
+                return _original(*args, **kwargs)
 
-            return run
-
-        for name, model in policy.models.items():
-            model.loss = labelled(name, original[name])
+        net.forward = labelled
         trainer.step()
 
         with profile(activities=activities) as prof:
             profiled_step(trainer)
-        for name, model in policy.models.items():
-            model.loss = original[name]
+        del net.forward
         events = prof.key_averages()
         total = sum(e.self_cpu_time_total for e in events)
         regions = {

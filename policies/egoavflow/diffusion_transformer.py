@@ -274,10 +274,22 @@ class StackedCrossAttention(nn.Module):
         n, B, L, D = x_nbld.shape
         H, hd = self.num_heads, self.head_dim
         q = self.q_norm(self.to_q(x_nbld, members).view(n, B, L, H, hd).transpose(2, 3), members)
+        dropout = self.dropout if self.training else 0.0
+        if kv is None and n > 1 and len({c.shape for c in contexts}) == 1:
+            # Contexts of one length (e.g. every member on a history group): one batched attention.
+            k, v = self.to_kv(torch.stack(contexts), members).view(n, B, -1, 2, H, hd).unbind(3)
+            k = self.k_norm(k.transpose(2, 3), members)
+            S = k.shape[-2]
+            out = F.scaled_dot_product_attention(
+                q.reshape(n * B, H, L, hd),
+                k.reshape(n * B, H, S, hd),
+                v.transpose(2, 3).reshape(n * B, H, S, hd),
+                dropout_p=dropout,
+            )
+            return self.to_out(out.view(n, B, H, L, hd).transpose(2, 3).reshape(n, B, L, D), members)
         if kv is None:
             first = range(self.to_q.weight.shape[0])[members].start
             kv = [self.context_kv(first + a, context) for a, context in enumerate(contexts)]
-        dropout = self.dropout if self.training else 0.0
         outs = []
         for a, (k, v) in enumerate(kv):
             Bc = k.shape[0]
