@@ -194,11 +194,19 @@ class StackedLinear(nn.Module):
         self.weight = nn.Parameter(torch.empty(n, out_dim, in_dim))
         self.bias = nn.Parameter(torch.empty(n, out_dim))
 
-    def forward(self, x: Tensor, members: slice = slice(None)) -> Tensor:
-        """``x (n, ..., in) -> (n, ..., out)``, row ``a`` through layer ``members[a]``."""
+    def forward(self, x: Tensor, members: slice = slice(None), gain: Tensor | None = None) -> Tensor:
+        """``x (n, ..., in) -> (n, ..., out)``, row ``a`` through layer ``members[a]``; ``gain (n, in)``
+        (a preceding RMSNorm's weight) scales the input first."""
         w, b = self.weight[members], self.bias[members]
         n = x.shape[0]
-        out = torch.baddbmm(b.unsqueeze(1), x.reshape(n, -1, x.shape[-1]), w.transpose(1, 2))
+        x_2d = x.reshape(n, -1, x.shape[-1])
+        if gain is not None:
+            # (x * g) W^T = x (W * g)^T: the gain goes to whichever of the input and the weight is smaller.
+            if x_2d.shape[1] > w.shape[1]:
+                w = w * gain.unsqueeze(1)
+            else:
+                x_2d = x_2d * gain.unsqueeze(1)
+        out = torch.baddbmm(b.unsqueeze(1), x_2d, w.transpose(1, 2))
         return out.view(*x.shape[:-1], w.shape[1])
 
 
@@ -213,6 +221,10 @@ class StackedRMSNorm(nn.Module):
         w = self.weight[members]
         return F.rms_norm(x, w.shape[-1:]) * w.view(w.shape[0], *(1,) * (x.ndim - 2), w.shape[-1])
 
+    def normalize_into(self, linear: StackedLinear, x: Tensor, members: slice = slice(None)) -> Tensor:
+        """``linear(self(x))``, the norm's weight applied inside the linear layer (see its ``gain``)."""
+        return linear(F.rms_norm(x, self.weight.shape[-1:]), members, gain=self.weight[members])
+
 
 class StackedSelfAttention(nn.Module):
     """:class:`Attention` over its own sequence for ``n`` members, queries, keys and values from one
@@ -226,11 +238,15 @@ class StackedSelfAttention(nn.Module):
         self.k_norm = StackedRMSNorm(n, self.head_dim)
         self.to_out = StackedLinear(n, dim, dim)
 
-    def forward(self, x_nbld: Tensor, members: slice) -> Tensor:
+    def forward(self, x_nbld: Tensor, members: slice, norm: StackedRMSNorm) -> Tensor:
+        """Self-attention of ``norm(x)``."""
         n, B, L, D = x_nbld.shape
         H, hd = self.num_heads, self.head_dim
-        q, k, v = self.to_qkv(x_nbld, members).view(n, B, L, 3, H, hd).permute(3, 0, 1, 4, 2, 5)
-        q, k = self.q_norm(q, members), self.k_norm(k, members)  # (n, B, H, L, hd)
+        qkv = norm.normalize_into(self.to_qkv, x_nbld, members)
+        q, k, v = qkv.view(n, B, L, 3, H, hd).permute(3, 0, 1, 4, 2, 5)
+        # q.k of the RMS-normalised q, k with gains g_q, g_k is that of q * g_q * g_k and k: one product.
+        gain = (self.q_norm.weight[members] * self.k_norm.weight[members]).view(n, 1, 1, 1, hd)
+        q, k = F.rms_norm(q, (hd,)) * gain, F.rms_norm(k, (hd,))  # (n, B, H, L, hd)
         out = F.scaled_dot_product_attention(
             q.reshape(n * B, H, L, hd),
             k.reshape(n * B, H, L, hd),
@@ -268,12 +284,14 @@ class StackedCrossAttention(nn.Module):
         contexts: list[Tensor] | None,
         kv: list[tuple[Tensor, Tensor]] | None,
         members: slice,
+        norm: StackedRMSNorm,
     ) -> Tensor:
-        """Row ``a`` of ``x (n, B, L, D)`` attends to ``contexts[a] (B, L_a, D)``, or to the precomputed
-        :meth:`context_kv` ``kv[a]`` of ``B / r`` contexts, each shared by ``r`` consecutive rows."""
+        """Row ``a`` of ``norm(x) (n, B, L, D)`` attends to ``contexts[a] (B, L_a, D)``, or to the
+        precomputed :meth:`context_kv` ``kv[a]`` of ``B / r`` contexts, each shared by ``r`` rows."""
         n, B, L, D = x_nbld.shape
         H, hd = self.num_heads, self.head_dim
-        q = self.q_norm(self.to_q(x_nbld, members).view(n, B, L, H, hd).transpose(2, 3), members)
+        q = norm.normalize_into(self.to_q, x_nbld, members).view(n, B, L, H, hd).transpose(2, 3)
+        q = self.q_norm(q, members)
         dropout = self.dropout if self.training else 0.0
         if kv is None and n > 1 and len({c.shape for c in contexts}) == 1:
             # Contexts of one length (e.g. every member on a history group): one batched attention.
@@ -328,9 +346,9 @@ class StackedBlock(nn.Module):
         kv: list[tuple[Tensor, Tensor]] | None = None,
         members: slice = slice(None),
     ) -> Tensor:
-        x = x_nbld + self.self_attn(self.norm_self(x_nbld, members), members)
-        x = x + self.cross_attn(self.norm_cross(x, members), contexts, kv, members)
-        h = F.gelu(self.ff["0"](self.norm_ff(x, members), members), approximate="tanh")
+        x = x_nbld + self.self_attn(x_nbld, members, self.norm_self)
+        x = x + self.cross_attn(x, contexts, kv, members, self.norm_cross)
+        h = F.gelu(self.norm_ff.normalize_into(self.ff["0"], x, members), approximate="tanh")
         h = F.dropout(h, self.dropout, self.training)
         return x + self.ff["3"](h, members)
 
