@@ -187,3 +187,11 @@ def test_stacked_transformer_computes_each_members_network():
     for name, net in nets.items():
         assert back[name].keys() == net.state_dict().keys()
         assert all(torch.equal(v, back[name][k]) for k, v in net.state_dict().items())
+
+
+def test_a_saved_checkpoint_without_one_models_weights_is_refused():
+    """Converting the saved layout needs all three models' transformers: one missing is named."""
+    policy = tiny_policy()
+    state = {k: v for k, v in reference_state_dict().items() if not k.startswith("models.view.")}
+    with pytest.raises(ValueError, match=r"no weights for \['view'\]"):
+        policy.load_state_dict(state, strict=False)
