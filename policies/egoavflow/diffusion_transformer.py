@@ -8,6 +8,10 @@ the blocks cycle through the groups, layer ``i`` attending to group ``i mod G``.
 
 The attention is written out because ``torch.nn.MultiheadAttention`` has no QK-norm; the timestep
 embedding and the noise schedulers are diffusers'.
+
+:class:`StackedDiffusionTransformer` holds several such transformers of one width and depth (the
+policy's three) with a leading member axis on their weights and runs them in one batched pass;
+:class:`MemberNet` runs one member of it as a :class:`DiffusionTransformer`.
 """
 
 from __future__ import annotations
