@@ -94,6 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="the policy observes perfect tracking (every query point at its true position, flagged "
         "seen): what pi_r does when the camera's view does not limit what it knows",
     )
+    variants.add_argument(
+        "--perception",
+        choices=["truth", "live"],
+        help="the flow the policy observes: the simulator's (truth, default) or the live tracker's on "
+        "the rendered colour and depth (live: what a rig would give it; the env still scores the truth)",
+    )
     return p
 
 
@@ -120,6 +126,7 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         "coverage_points": args.coverage_points,
         "n_action_steps": args.n_action_steps,
         "oracle_tracking": args.oracle_tracking,
+        "perception": args.perception,
     }
     names = {f.name for f in fields(BenchmarkConfig)}
     return replace(base, **{k: v for k, v in overrides.items() if v is not None and k in names})

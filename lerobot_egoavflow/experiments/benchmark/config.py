@@ -48,6 +48,7 @@ class BenchmarkConfig:
     # variants/<name>/ outputs, and may differ from the folder's other evaluations):
     n_action_steps: int | None = None  # H, steps executed per plan (None: the trained policy's, paper 12)
     oracle_tracking: bool = False  # the policy observes every query point at its true position, seen
+    perception: str = "truth"  # the flow the policy observes: the simulator's ("truth") or tracked ("live")
     quick: bool = False  # the small version (set by --quick)
 
     def __post_init__(self):
@@ -68,6 +69,8 @@ class BenchmarkConfig:
         for name in ("n_demos", "train_steps", "batch_size", "n_episodes", "episode_length", "n_calibration"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.perception not in ("truth", "live"):
+            raise ValueError(f"--perception must be 'truth' or 'live', got {self.perception!r}")
         if self.n_action_steps is not None and self.n_action_steps < 1:
             raise ValueError(f"--n-action-steps must be at least 1, got {self.n_action_steps}")
 
@@ -93,10 +96,12 @@ class BenchmarkConfig:
     def variant(self) -> str:
         """The evaluation variant's name ("" for the benchmark itself): ``H6``, ``oracle``, ``H6_oracle``."""
         parts = [f"H{self.n_action_steps}"] if self.n_action_steps is not None else []
-        return "_".join(parts + (["oracle"] if self.oracle_tracking else []))
+        parts += ["oracle"] if self.oracle_tracking else []
+        parts += ["live"] if self.perception == "live" else []
+        return "_".join(parts)
 
 
-EVALUATION_VARIANT_FIELDS = ("n_action_steps", "oracle_tracking")
+EVALUATION_VARIANT_FIELDS = ("n_action_steps", "oracle_tracking", "perception")
 
 
 def eval_dir(task_dir: Path, config: BenchmarkConfig) -> Path:

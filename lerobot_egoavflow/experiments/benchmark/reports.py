@@ -375,6 +375,11 @@ def variant_line(config: dict) -> str:
             "perfect tracking: the policy's flow observation holds every query point at its true "
             "position, flagged seen (the env still scores what the camera sees)"
         )
+    if config.get("perception") == "live":
+        parts.append(
+            "live perception: the policy's flow comes from the live tracker on the rendered colour and "
+            "depth (`--env.perception=live`), not the simulator's truth"
+        )
     if not parts:
         return ""
     return "Evaluation variant of the trained policies: " + "; ".join(parts) + ".\n\n"

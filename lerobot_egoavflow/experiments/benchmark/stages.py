@@ -287,7 +287,13 @@ def run_benchmark(out: Path, config: BenchmarkConfig, command: str = "", progres
         fixed = stage_fixed_view(env, config, state)
         say(f"[{task}] 5/5 evaluation: {', '.join(METHOD_LABELS[m] for m in config.methods)}")
         start = stage_start_pose(task, dataset, config, state)
-        env = EgoAVFlowEnv(task, pixels=False, episode_length=config.episode_length, wx_start_pose=start)
+        env = EgoAVFlowEnv(
+            task,
+            pixels=False,
+            episode_length=config.episode_length,
+            wx_start_pose=start,
+            perception=config.perception,
+        )
         runner = PolicyRunner(
             model,
             env,
