@@ -41,21 +41,36 @@ from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
 
 from .tracker import LKConfig, to_gray, track_points
 
+# A point's motion hypotheses between ticks, in this order (``LiveFlow.hypothesis``).
+MOTIONS = ("supports", "static", "gripper")
+GRIPPER = MOTIONS.index("gripper")
+
 
 @dataclass(frozen=True)
 class LiveFlowConfig:
     lk: LKConfig = field(default_factory=LKConfig)  # the Lucas-Kanade tracker's settings
     max_depth_jump_m: float = 0.10  # measured vs predicted depth beyond this: occluded (public code: 10 cm)
-    same_surface_m: float = 0.02  # a point without a template is seen when depth matches within this
+    same_surface_m: float = (
+        0.02  # a point found at its prediction alone is seen when depth matches within this
+    )
     depth_window: int = DEFAULT_DEPTH_WINDOW  # robust depth window, pixels (as the converter)
     margin_px: float = 3.0  # a point this close to the border counts as outside the image
     min_supports: int = 3  # support features a query point needs for a motion prediction
     max_supports: int = 20  # support features seeded per query point
     support_radius_px: float = 25.0  # support features are seeded within this image radius ...
-    support_radius_m: float = 0.04  # ... and this 3D distance of their query point (its surface)
+    support_radius_m: float = 0.02  # ... and this 3D distance of their query point (its surface)
     max_correction_px: float = 3.0  # most LK may move a support-predicted point from its prediction
-    warp_template: bool = True  # warp the template into the live view (camera motion) before LK
-    depth_fallback: bool = True  # a point LK loses is still seen where the depth at its predicted pixel fits
+    warp_template: bool = True  # also track from the template warped into the live view (camera motion)
+    depth_fallback: bool = (
+        True  # a point LK loses is still seen at its predicted pixel if image and depth fit
+    )
+    gripper_radius_m: float = 0.15  # points this close to the gripper may move with it (a carried object)
+    patch_px: int = 15  # side of the patches whose normalised cross-correlation ranks the motion hypotheses
+    min_ncc: float = 0.8  # a point LK loses is seen at its predicted pixel only above this correlation
+    carried_prior_ncc: float = (
+        0.1  # correlation bonus of the gripper's motion for a point near the closed gripper
+    )
+    carried_max_error_m: float = 0.005  # gripper motion at a point that shows whether the point moved with it
 
 
 def warp_to_view(
@@ -96,6 +111,28 @@ def warp_to_view(
     return np.where(missing, live_gray, warped).astype(np.uint8)
 
 
+def patch_ncc(
+    source_gray: np.ndarray,
+    source_uv_n2: np.ndarray,
+    target_gray: np.ndarray,
+    target_uv_n2: np.ndarray,
+    size: int,
+) -> np.ndarray:
+    """Normalised cross-correlation ``(N,)`` of ``size x size`` patches (sub-pixel, bilinear) around
+    ``source_uv_n2`` in the source and ``target_uv_n2`` in the target; -1 where a patch has no contrast."""
+    out = np.full(len(source_uv_n2), -1.0)
+    for i, (a, b) in enumerate(zip(source_uv_n2, target_uv_n2, strict=True)):
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            continue
+        pa = cv2.getRectSubPix(source_gray, (size, size), (float(a[0]), float(a[1]))).astype(np.float64)
+        pb = cv2.getRectSubPix(target_gray, (size, size), (float(b[0]), float(b[1]))).astype(np.float64)
+        pa, pb = pa - pa.mean(), pb - pb.mean()
+        norm = np.sqrt((pa * pa).sum() * (pb * pb).sum())
+        if norm > 1e-6:
+            out[i] = float((pa * pb).sum() / norm)
+    return out
+
+
 class LiveFlow:
     """Stateful tracker of ``N`` query points producing the dataset's ``observation.flow`` (N, 4)."""
 
@@ -108,18 +145,26 @@ class LiveFlow:
         self.points = np.asarray(points_marker_n3, dtype=np.float64).copy()
         n = len(self.points)
         self.seen = np.zeros(n, dtype=bool)  # observed in the last tick
+        self.tracked = np.zeros(n, dtype=bool)  # ... by LK (else found at its predicted pixel)
+        self.hypothesis = np.zeros(n, dtype=np.int64)  # the motion hypothesis each point took (MOTIONS)
+        self.carried = np.zeros(n, dtype=bool)  # near the closed gripper and moving with it
+        self._gripper_was_closed = False
         self.template_gray: list[np.ndarray | None] = [None] * n  # the last image each point was seen in
         self.template_depth: list[np.ndarray | None] = [None] * n  # ... its depth image
         self.template_pose: list[np.ndarray | None] = [None] * n  # ... and its T_marker_cam
         self.template_uv = np.full((n, 2), np.nan)  # ... and its pixel there
         self.uv = np.full((n, 2), np.nan)  # pixel in the live image (NaN when not seen)
+        # Where each point is believed to be: its observation when seen, else moved by its chosen motion
+        # (the output holds the last observation instead: the converter's last-valid rule).
+        self._estimate = self.points.copy()
         # Support features: corners near each query point on its surface, tracked frame to frame; their
         # median 3D displacement predicts where a moved object's query point is before LK refines it.
         self.support_uv = np.empty((0, 2))  # pixel in the previous image
         self.support_p = np.empty((0, 3))  # 3D position, marker frame
         self.support_owner = np.empty(0, dtype=np.int64)  # the query point each one supports
         self._previous_gray: np.ndarray | None = None
-        self._motion = np.zeros_like(self.points)  # each query point's last predicted 3D motion
+        self._motion = np.zeros_like(self.points)  # each point's last 3D motion (constant velocity)
+        self._T_marker_gripper: np.ndarray | None = None  # the gripper pose of the last tick
 
     @classmethod
     def from_pixels(
@@ -142,25 +187,57 @@ class LiveFlow:
         flow.step(rgb, depth_m, T_marker_cam)
         return flow
 
-    def step(self, rgb: np.ndarray, depth_m: np.ndarray, T_marker_cam: np.ndarray) -> np.ndarray:
-        """One tick: the flow ``(N, 4)`` in the marker frame (position, indicator) for this image."""
+    def step(
+        self,
+        rgb: np.ndarray,
+        depth_m: np.ndarray,
+        T_marker_cam: np.ndarray,
+        T_marker_gripper: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """One tick: the flow ``(N, 4)`` in the marker frame (position, indicator) for this image.
+
+        ``T_marker_gripper``: the manipulator's gripper pose (its FK) while the gripper is closed, else
+        None. It adds the hypothesis that a point near it moves rigidly with it (a carried object), which
+        the support corners cannot predict on the tick the object starts to move, and with which a
+        carried point is found again after an occlusion.
+        """
         cfg = self.config
         gray = to_gray(rgb)
         depth = np.asarray(depth_m, dtype=np.float64)
         T_cam_marker = invert_transform(T_marker_cam)
-        predicted = self.points + self._support_motion(gray, depth, T_marker_cam)
-        supported = np.bincount(self.support_owner, minlength=len(self.points)) >= cfg.min_supports
-        guess, z_pred = self.camera.project(transform_points(T_cam_marker, predicted))
-        in_view = self.camera.in_image(guess, cfg.margin_px) & (z_pred > 0)
-        found = np.full_like(guess, np.nan)
-        tracked = np.zeros(len(self.points), dtype=bool)
-        # Points with a template: LK from the image each was last seen in (grouped by that image).
+        n = len(self.points)
+        previous_estimate = self._estimate.copy()
+        T_delta = None  # the gripper's motion since the last tick, marker frame
+        if T_marker_gripper is not None and self._T_marker_gripper is not None:
+            T_delta = np.asarray(T_marker_gripper, dtype=np.float64) @ invert_transform(
+                self._T_marker_gripper
+            )
+        support_motion = self._support_motion(gray, depth, T_marker_cam, T_delta)
+        supported = np.bincount(self.support_owner, minlength=n) >= cfg.min_supports
+        # Motion hypotheses since the last tick (MOTIONS): the supports' (none without supports), none,
+        # and the gripper's rigid motion for points near it where its pose is known.
+        hypotheses = [self._estimate + support_motion, self._estimate]
+        near = np.zeros(n, dtype=bool)
+        if T_delta is not None:
+            gripper_xyz = self._T_marker_gripper[:3, 3]
+            near = np.linalg.norm(self._estimate - gripper_xyz, axis=1) <= cfg.gripper_radius_m
+            carried = transform_points(T_delta, self._estimate)
+            hypotheses.append(np.where(near[:, None], carried, self._estimate))
+        projected = [self.camera.project(transform_points(T_cam_marker, p)) for p in hypotheses]
+        guesses, depths = [uv for uv, _ in projected], [z for _, z in projected]
+        # Where each point's template shows it (its last observation), seen from the live camera.
+        uv_static, _ = self.camera.project(transform_points(T_cam_marker, self.points))
+        best = np.full(n, -np.inf)  # the best hypothesis' patch correlation so far
+        found = np.full((n, 2), np.nan)
+        chosen = np.zeros(n, dtype=np.int64)
+        tracked = np.zeros(n, dtype=bool)
         for template in {id(t): t for t in self.template_gray if t is not None}.values():
-            idx = np.flatnonzero(np.array([t is template for t in self.template_gray]) & in_view)
-            if not len(idx):
-                continue
+            idx = np.flatnonzero(np.array([t is template for t in self.template_gray]))
+            # The template as it was (the point's own motion) and, where asked, warped into the live
+            # view (the camera's motion over a static scene).
+            sources = [(template, self.template_uv[idx])]
             if cfg.warp_template:
-                source = warp_to_view(
+                warped = warp_to_view(
                     template,
                     self.template_depth[idx[0]],
                     self.template_pose[idx[0]],
@@ -169,26 +246,54 @@ class LiveFlow:
                     T_marker_cam,
                     self.camera,
                 )
-                uv, ok = track_points(source, guess[idx], gray, guess[idx], cfg.lk)
-            else:  # LK from the template itself, from the point's pixel there
-                uv, ok = track_points(template, self.template_uv[idx], gray, guess[idx], cfg.lk)
-            # Where the supports predict the point, LK only refines: a larger jump is LK sliding along a
-            # silhouette or onto the texture's next period, and the prediction stands.
-            jump_px = np.linalg.norm(uv - guess[idx], axis=1)
-            ok &= ~(supported[idx] & (jump_px > cfg.max_correction_px))
-            found[idx[ok]] = uv[ok]
-            tracked[idx[ok]] = True
-        # Points never seen or lost by LK (no texture, or the check failed): their predicted pixel, if the
-        # depth there is theirs (within ``same_surface_m``).
-        fresh = in_view & ~tracked
-        if not cfg.depth_fallback:
-            fresh &= np.array([t is None for t in self.template_gray])
-        found[fresh] = guess[fresh]
-        candidate = tracked | fresh
-        z = np.full(len(self.points), np.nan)
+                sources.append((warped, uv_static[idx]))
+            for h, (guess, z_pred) in enumerate(zip(guesses, depths, strict=True)):
+                in_view = self.camera.in_image(guess[idx], cfg.margin_px) & (z_pred[idx] > 0)
+                for source, source_uv in sources:
+                    uv, ok = track_points(source, source_uv, gray, guess[idx], cfg.lk)
+                    ok &= in_view & (
+                        self.carried[idx] == (h == GRIPPER)
+                    )  # carried: the gripper's motion only
+                    # Where the supports predict the point, LK only refines: a larger jump is LK sliding
+                    # along a silhouette or onto the texture's next period.
+                    jump_px = np.linalg.norm(uv - guess[idx], axis=1)
+                    # The same for a carried point and the gripper's motion.
+                    predicted = supported[idx] if h == 0 else self.carried[idx] & (h == GRIPPER)
+                    ok &= ~(predicted & (jump_px > cfg.max_correction_px))
+                    score = np.where(ok, patch_ncc(source, source_uv, gray, uv, cfg.patch_px), -np.inf)
+                    if h == GRIPPER:  # the prior of a point near the closed gripper: it moves with it
+                        score = score + cfg.carried_prior_ncc * self.carried[idx]
+                    better = score > best[idx]
+                    sel = idx[better]
+                    best[sel], found[sel], chosen[sel], tracked[sel] = score[better], uv[better], h, True
+        # Points never seen, or lost by LK: the first hypothesis' pixel whose depth is theirs (within
+        # ``same_surface_m``) and, for a point with a template, whose image matches it.
+        for i in np.flatnonzero(~tracked):
+            for h, (guess, z_pred) in enumerate(zip(guesses, depths, strict=True)):
+                if not (self.camera.in_image(guess[i : i + 1], cfg.margin_px)[0] and z_pred[i] > 0):
+                    continue
+                if self.carried[i] != (h == GRIPPER):
+                    continue
+                if self.template_gray[i] is None or self.carried[i]:
+                    found[i], chosen[i] = guess[i], h
+                    break
+                if not cfg.depth_fallback:
+                    break
+                score = patch_ncc(
+                    self.template_gray[i], self.template_uv[i : i + 1], gray, guess[i : i + 1], cfg.patch_px
+                )[0]
+                if score >= cfg.min_ncc and score > best[i]:
+                    best[i], found[i], chosen[i] = score, guess[i], h
+        candidate = np.all(np.isfinite(found), axis=1)
+        # A point found nowhere keeps moving as it last did (a carried point stays with the gripper).
+        chosen = np.where(candidate, chosen, np.minimum(self.hypothesis, len(hypotheses) - 1))
+        z_pred = np.choose(chosen, depths)
+        z = np.full(n, np.nan)
         if candidate.any():
             z[candidate] = robust_depth_at(depth[None], found[candidate][None], window=cfg.depth_window)[0]
-        jump = np.where(tracked, cfg.max_depth_jump_m, cfg.same_surface_m)
+        # The public code's 10 cm rule for a point LK found from a motion it had to guess; a point found
+        # at its prediction alone, or carried (the gripper's motion is known), must match its depth closely.
+        jump = np.where(tracked & ~self.carried, cfg.max_depth_jump_m, cfg.same_surface_m)
         with np.errstate(invalid="ignore"):
             seen = candidate & np.isfinite(z) & (np.abs(z - z_pred) <= jump)
             seen &= self.camera.in_image(found, cfg.margin_px)
@@ -197,6 +302,25 @@ class LiveFlow:
         self.points = hold_last_valid(
             np.stack([self.points, observed]), np.stack([np.ones_like(seen), seen])
         )[1]
+        # An unseen point's estimate follows its chosen motion (a carried point is looked for where the
+        # gripper took it); supports of a point that did not take their motion are on another body.
+        self._estimate = np.where(seen[:, None], observed, np.stack(hypotheses)[chosen, np.arange(n)])
+        self._motion = self._estimate - previous_estimate
+        keep = chosen[self.support_owner] == 0
+        self.support_uv, self.support_p = self.support_uv[keep], self.support_p[keep]
+        self.support_owner = self.support_owner[keep]
+        if T_delta is None:  # the gripper is open: nothing is carried
+            self.carried[:] = False
+        else:
+            # A point near the closed gripper is carried until the gripper moves it noticeably and it is
+            # seen where it was rather than where the gripper took it.
+            e_gripper = np.linalg.norm(observed - hypotheses[GRIPPER], axis=1)
+            e_static = np.linalg.norm(observed - previous_estimate, axis=1)
+            moved = np.linalg.norm(hypotheses[GRIPPER] - previous_estimate, axis=1) > cfg.carried_max_error_m
+            decided = seen & near & moved
+            was = np.where(self._gripper_was_closed, self.carried, near)
+            self.carried = near & np.where(decided, e_gripper < e_static, was)
+        self._gripper_was_closed = T_delta is not None
         for i in np.flatnonzero(seen):
             self.template_gray[i] = gray
             self.template_depth[i] = depth
@@ -204,21 +328,31 @@ class LiveFlow:
         self.template_uv[seen] = found[seen]
         self.uv = np.where(seen[:, None], found, np.nan)
         self.seen = seen
+        self.tracked = tracked & seen
+        self.hypothesis = chosen
+        if T_marker_gripper is not None:
+            self._T_marker_gripper = np.asarray(T_marker_gripper, dtype=np.float64)
         self._seed_supports(gray, depth, T_marker_cam)
         self._previous_gray = gray
         return np.concatenate([self.points, seen[:, None].astype(np.float64)], axis=1)
 
-    def _support_motion(self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray) -> np.ndarray:
+    def _support_motion(
+        self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray, T_delta: np.ndarray | None
+    ) -> np.ndarray:
         """Track the support features into ``gray``; per query point the median 3D displacement of its
-        surviving supports (zero with fewer than ``min_supports``), ``(N, 3)``. Lost supports are dropped."""
+        surviving supports (zero with fewer than ``min_supports``), ``(N, 3)``. Lost supports are dropped.
+
+        Each support is first expected where its point's last motion takes it (constant velocity; the
+        gripper's motion ``T_delta`` for a point that moved with it), so that LK starts within a fraction
+        of the (repetitive) texture's period of the answer."""
         cfg = self.config
         motion = np.zeros_like(self.points)
         if self._previous_gray is None or len(self.support_p) == 0:
-            self._motion = motion
             return motion
-        # Constant velocity: each support is first expected where its query point's last motion takes it,
-        # so LK starts within a fraction of the (repetitive) texture's period of the answer.
         prior = self.support_p + self._motion[self.support_owner]
+        if T_delta is not None:
+            carried = self.hypothesis[self.support_owner] == GRIPPER
+            prior[carried] = transform_points(T_delta, self.support_p[carried])
         guess, z_pred = self.camera.project(transform_points(invert_transform(T_marker_cam), prior))
         uv, ok = track_points(self._previous_gray, self.support_uv, gray, guess, cfg.lk)
         z = np.full(len(uv), np.nan)
@@ -234,7 +368,6 @@ class LiveFlow:
             if mine.sum() >= cfg.min_supports:
                 motion[i] = np.median(delta[mine], axis=0)
         self.support_uv, self.support_p, self.support_owner = uv[ok], p_new, owner
-        self._motion = motion
         return motion
 
     def _seed_supports(self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray) -> None:
@@ -253,7 +386,7 @@ class LiveFlow:
             z = robust_depth_at(depth[None], uv[None], window=cfg.depth_window)[0]
             ok = np.isfinite(z)
             p = transform_points(T_marker_cam, self.camera.unproject(uv[ok], z[ok]))
-            near = np.linalg.norm(p - self.points[i], axis=1) <= cfg.support_radius_m
+            near = np.linalg.norm(p - self._estimate[i], axis=1) <= cfg.support_radius_m
             keep = self.support_owner != i
             self.support_uv = np.concatenate([self.support_uv[keep], uv[ok][near]])
             self.support_p = np.concatenate([self.support_p[keep], p[near]])

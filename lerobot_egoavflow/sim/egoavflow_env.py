@@ -496,7 +496,9 @@ class EgoAVFlowEnv(gym.Env):
         if self.use_pixels or self.use_depth or self._live is not None:
             rgb, depth, _ = self._ego.render(sc.data, T_world_cam, self.z1.camera_housing_body)
         if self._live is not None:
-            flow = self._live.step(rgb, depth, T_MARKER_WORLD @ T_world_cam)
+            # The closed WidowX's tool pose (its FK on a rig) lets the tracker follow a carried object.
+            T_marker_gripper = T_MARKER_WORLD @ T_world_tool if self._gripper_closed > 0.5 else None
+            flow = self._live.step(rgb, depth, T_MARKER_WORLD @ T_world_cam, T_marker_gripper)
         obs = {
             "agent_pos": _box(
                 gripper_pose10_from_transform(
