@@ -3,7 +3,9 @@
 Runs scripted-oracle episodes with the live tracker and, per point-step, compares the live flow with
 the truth: the position error while both see a point (split by how the point was found: LK from its
 template, or its predicted pixel alone), and the indicator disagreements split into misses (truth
-visible, live not) and false sightings (live seen, truth occluded or out of the image).
+visible, live not) and false sightings (live seen, truth occluded or out of the image). ``--per-step``
+prints each tick's indicators, errors (mm), pixel errors, motion hypotheses (``live_flow.MOTIONS``
+index), support counts and the estimated against the true motion (mm).
 
 Run: ``python benchmarks/diag_live_flow.py --task spray --seeds 1000 1001 --steps 40``.
 """
@@ -26,13 +28,6 @@ def run_episode(task: str, seed: int, steps: int, size: tuple[int, int], config:
 
     env = EgoAVFlowEnv(task, image_size=size, pixels=False, perception="live")
     oracle = ScriptedOracle(env, "oracle")
-    if config is not None:
-        _reset = env.reset
-
-        def reset(**kw):
-            out = _reset(**kw)
-            return out
-
     obs, _ = env.reset(seed=seed, options=oracle.reset_options())
     if config is not None:  # restart with the configuration under test from the same annotation
         env._live = LiveFlow(env.camera, transform_points(T_MARKER_WORLD, env._held_points), config)
@@ -136,7 +131,8 @@ def main() -> None:
                     f"  t={r['t']:2d} vis={''.join(map(str, r['visible'].astype(int)))} "
                     f"seen={''.join(map(str, seen))} lk={''.join(map(str, r['tracked'].astype(int)))} "
                     f"err={np.round(e).astype(int).tolist()} px={np.round(px, 1).tolist()} "
-                    f"hyp={''.join(map(str, r['hypothesis']))} sup={r['supports'].tolist()} mot={np.round(r['motion_mm']).astype(int).tolist()} "
+                    f"hyp={''.join(map(str, r['hypothesis']))} sup={r['supports'].tolist()} "
+                    f"mot={np.round(r['motion_mm']).astype(int).tolist()} "
                     f"true_mot={np.round(r['true_motion_mm']).astype(int).tolist()}"
                 )
     s = summarise(all_rows)

@@ -1,6 +1,8 @@
 """Live perception: Lucas-Kanade tracking, its forward-backward check, the depth-consistency rule,
 query-point transfer by feature matching, and the live flow against the simulation's truth."""
 
+import functools
+
 import cv2
 import numpy as np
 import pytest
@@ -9,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from lerobot_egoavflow.geometry.camera import D435_COLOR
 from lerobot_egoavflow.geometry.se3 import transform_points
-from lerobot_egoavflow.perception.live_flow import LiveFlow
+from lerobot_egoavflow.perception.live_flow import MOTIONS, LiveFlow
 from lerobot_egoavflow.perception.query_points import (
     QueryPointError,
     load_query_pixels,
@@ -121,50 +123,94 @@ def test_cotracker_needs_its_checkpoint_on_disk(tmp_path):
         CoTrackerOnline(tmp_path / "scaled_online.pth")
 
 
-def _live_flow_against_truth(arm: str, steps: int = 40) -> tuple[float, float]:
+# Seeds the tracker's settings were not tuned on (benchmarks/diag_live_flow.py ran 1000-1004 for that).
+HELD_OUT_SEEDS = (1005, 1006, 1007)
+
+
+@functools.cache
+def _live_flow_against_truth(seeds: tuple[int, ...] = HELD_OUT_SEEDS, steps: int = 40) -> tuple[float, float]:
     """Median position error while both see a point, and indicator agreement, of ``perception="live"``
-    over a scripted-oracle spray episode (seed 1000)."""
+    over scripted-oracle spray episodes (pooled over ``seeds``)."""
     from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
     from lerobot_egoavflow.sim.oracle import ScriptedOracle
     from lerobot_egoavflow.sim.scene import T_MARKER_WORLD
 
-    env = EgoAVFlowEnv("spray", pixels=False, perception="live", arm=arm)
+    env = EgoAVFlowEnv("spray", pixels=False, perception="live", arm="widowx_ai")
     oracle = ScriptedOracle(env, "oracle")
-    obs, _ = env.reset(seed=1000, options=oracle.reset_options())
-    oracle.reset()
     errors, agree, total = [], 0, 0
-    for _ in range(steps):
-        truth = transform_points(T_MARKER_WORLD, env.task_spec.points_world(env.object_pose_world()))
-        visible = env._last_visible
-        live_seen = obs["flow"][:, 3] > 0.5
-        agree += int((live_seen == visible).sum())
-        total += len(visible)
-        both = live_seen & visible
-        errors += list(np.linalg.norm(obs["flow"][both, :3] - truth[both], axis=1))
-        obs, _, terminated, truncated, _ = env.step(oracle.act())
-        if terminated or truncated:
-            break
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed, options=oracle.reset_options())
+        oracle.reset()
+        for _ in range(steps):
+            truth = transform_points(T_MARKER_WORLD, env.task_spec.points_world(env.object_pose_world()))
+            visible = env._last_visible
+            live_seen = obs["flow"][:, 3] > 0.5
+            agree += int((live_seen == visible).sum())
+            total += len(visible)
+            both = live_seen & visible
+            errors += list(np.linalg.norm(obs["flow"][both, :3] - truth[both], axis=1))
+            obs, _, terminated, truncated, _ = env.step(oracle.act())
+            if terminated or truncated:
+                break
     return float(np.median(errors)), agree / total
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 20's target (1 cm median, 95 % agreement) is not met yet")
-def test_live_flow_meets_the_target_against_the_simulation_truth():
-    """The acceptance target: within 1 cm (median) of the truth while both see a point, indicators
-    agreeing >= 95 %. Strict: once the tracker meets it, this test fails until the mark is removed."""
-    median, agreement = _live_flow_against_truth("widowx_ai")
-    assert median < 0.01 and agreement >= 0.95
+def test_live_flow_meets_the_error_target_against_the_simulation_truth():
+    """Issue 20's accuracy target on seeds the tracker was not tuned on: median error under 1 cm while
+    both see a point (measured 4.8 mm), and indicators agreeing on at least 85 % of the point-steps
+    (measured 88 %; the 95 % target is the strict xfail below)."""
+    median, agreement = _live_flow_against_truth()
+    print(f"live flow: median {median * 1000:.1f} mm, agreement {agreement:.1%}")
+    assert median < 0.01
+    assert agreement >= 0.85
 
 
 @pytest.mark.slow
-def test_live_flow_follows_the_simulation_truth():
-    """What the tracker holds today (a regression bound, below the target above): median error under
-    2 cm while both see a point, indicators agreeing on at least 80 % of the point-steps (measured: 14.9 mm,
-    86 %)."""
-    median, agreement = _live_flow_against_truth("widowx_ai")
-    print(f"live flow: median {median * 1000:.1f} mm, agreement {agreement:.1%}")
-    assert median < 0.02
-    assert agreement >= 0.8
+@pytest.mark.xfail(strict=True, reason="issue 20's 95 % indicator agreement is not met yet (88 % held out)")
+def test_live_flow_meets_the_agreement_target_against_the_simulation_truth():
+    """Strict: once the tracker's indicators agree on 95 % of the point-steps, this test fails until the
+    mark is removed."""
+    _, agreement = _live_flow_against_truth()
+    assert agreement >= 0.95
+
+
+def test_a_carried_point_is_found_again_where_the_gripper_took_it():
+    """A textured plane moves with the closed gripper (3 cm per tick); the point is hidden on the second
+    moving tick (a nearer surface) and seen again on the third at its true position."""
+    tex = _texture(480, 640)
+    img0 = cv2.resize(tex, (CAMERA.width, CAMERA.height))
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    cam = np.eye(4)
+    uv = np.array([[160.0, 120.0]])
+    flow = LiveFlow.from_pixels(CAMERA, uv, img0, depth, cam)
+    p0 = flow.points[0].copy()
+
+    def gripper(dx_m: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = p0 + np.array([dx_m, 0.05, 0.0])  # 5 cm beside the point
+        return T
+
+    def image(dx_m: float) -> np.ndarray:
+        return _shift(img0, CAMERA.fx * dx_m / 0.6, 0.0)
+
+    flow.step(img0, depth, cam, gripper(0.0))  # the gripper closes ...
+    assert not flow.carried.any()
+    flow.step(img0, depth, cam, gripper(0.0))  # ... and stays closed: the point near it is carried
+    assert flow.carried.tolist() == [True]
+    out = flow.step(image(0.03), depth, cam, gripper(0.03))
+    assert out[0, 3] == 1.0
+    np.testing.assert_allclose(out[0, :3], p0 + np.array([0.03, 0, 0]), atol=2e-3)
+    hidden = depth.copy()
+    hidden[100:141, 170:231] = 0.45  # a nearer surface over where the point is now
+    out = flow.step(image(0.06), hidden, cam, gripper(0.06))
+    assert out[0, 3] == 0.0
+    np.testing.assert_allclose(out[0, :3], p0 + np.array([0.03, 0, 0]), atol=2e-3)  # last valid
+    out = flow.step(image(0.09), depth, cam, gripper(0.09))
+    assert out[0, 3] == 1.0 and flow.hypothesis[0] == MOTIONS.index("gripper")
+    np.testing.assert_allclose(out[0, :3], p0 + np.array([0.09, 0, 0]), atol=2e-3)
+    flow.step(image(0.09), depth, cam, None)  # the gripper opens: nothing is carried
+    assert not flow.carried.any()
 
 
 def test_live_perception_state_and_camera_pose_match_the_simulation():

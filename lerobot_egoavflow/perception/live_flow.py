@@ -70,7 +70,7 @@ class LiveFlowConfig:
     carried_prior_ncc: float = (
         0.1  # correlation bonus of the gripper's motion for a point near the closed gripper
     )
-    carried_max_error_m: float = 0.005  # gripper motion at a point that shows whether the point moved with it
+    carried_min_motion_m: float = 0.02  # gripper motion at a point that shows whether the point moved with it
 
 
 def warp_to_view(
@@ -316,7 +316,7 @@ class LiveFlow:
             # seen where it was rather than where the gripper took it.
             e_gripper = np.linalg.norm(observed - hypotheses[GRIPPER], axis=1)
             e_static = np.linalg.norm(observed - previous_estimate, axis=1)
-            moved = np.linalg.norm(hypotheses[GRIPPER] - previous_estimate, axis=1) > cfg.carried_max_error_m
+            moved = np.linalg.norm(hypotheses[GRIPPER] - previous_estimate, axis=1) > cfg.carried_min_motion_m
             decided = seen & near & moved
             was = np.where(self._gripper_was_closed, self.carried, near)
             self.carried = near & np.where(decided, e_gripper < e_static, was)

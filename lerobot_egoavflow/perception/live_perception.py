@@ -96,7 +96,13 @@ class LivePerception:
         if self.flow is None:
             raise RuntimeError("LivePerception.step before start(): no query points to track")
         T_marker_cam = self.T_marker_cam(q_z1)
-        flow_n4 = self.flow.step(rgb, depth_m, T_marker_cam)
+        # While the gripper is closed its pose (FK) lets the tracker follow a carried object.
+        T_marker_tool = None
+        if gripper_closed > 0.5:
+            T_marker_tool = (
+                self.T_marker_widowx_base @ self.widowx.forward(np.asarray(q_widowx, dtype=np.float64))[0]
+            )
+        flow_n4 = self.flow.step(rgb, depth_m, T_marker_cam, T_marker_tool)
         state = gripper_pose_in_marker(
             self.widowx,
             q_widowx,
