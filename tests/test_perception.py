@@ -2,6 +2,7 @@
 query-point transfer by feature matching, and the live flow against the simulation's truth."""
 
 import functools
+import importlib.util
 
 import cv2
 import numpy as np
@@ -121,6 +122,12 @@ def test_query_pixels_from_json_and_cli(tmp_path):
 def test_cotracker_needs_its_checkpoint_on_disk(tmp_path):
     with pytest.raises(FileNotFoundError, match="never fetched at run time"):
         CoTrackerOnline(tmp_path / "scaled_online.pth")
+    # With a checkpoint on disk but no ``cotracker`` package (it is not on PyPI), the error names it.
+    pytest.importorskip("torch")
+    if importlib.util.find_spec("cotracker") is None:
+        (tmp_path / "scaled_online.pth").write_bytes(b"")
+        with pytest.raises(ImportError, match="'cotracker' package"):
+            CoTrackerOnline(tmp_path / "scaled_online.pth")
 
 
 # Seeds the tracker's settings were not tuned on (benchmarks/diag_live_flow.py ran 1000-1004 for that).
