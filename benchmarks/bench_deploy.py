@@ -204,8 +204,8 @@ def time_send(frames: list[dict], wx_prefix: str, repeats: int) -> tuple[float, 
         q0 = np.asarray(robot._read()[: len(ARM_JOINTS)])
         times = []
         for i in range(repeats + 1):
-            # Small moves around the arm's pose (the guards' step cap passes them), one per tick.
-            q = q0 + 0.01 * np.sin(i) * np.ones(len(ARM_JOINTS))
+            # Small moves from the arm's pose (the guards' step cap passes them), one per tick.
+            q = q0 + 0.01 * abs(np.sin(i)) * np.ones(len(ARM_JOINTS))  # inside the limits from home
             action = {
                 **{f"{j}.pos": float(v) for j, v in zip(ARM_JOINTS, q, strict=True)},
                 "gripper.pos": 0.02,
