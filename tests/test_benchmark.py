@@ -609,3 +609,25 @@ def test_viz_of_a_results_folder_replays_the_folders_episode(quick_run, tmp_path
     assert f"{quick_run / 'doll' / 'state.json'} is missing" in capsys.readouterr().err
     assert viz.main(["--results", str(tmp_path), "--out", out]) == 2
     assert f"{tmp_path / 'config.json'} is missing" in capsys.readouterr().err
+
+
+def test_live_perception_is_an_evaluation_variant():
+    """``--perception live`` evaluates a folder's policies with the live tracker's flow, in its own
+    ``eval_live/`` and ``variants/live/``; a folder's config.json keeps the truth."""
+    from lerobot_egoavflow.experiments.benchmark.cli import build_parser, config_from_args
+    from lerobot_egoavflow.experiments.benchmark.config import (
+        EVALUATION_VARIANT_FIELDS,
+        BenchmarkConfig,
+        eval_dir,
+        outputs_dir,
+    )
+
+    config = config_from_args(build_parser().parse_args(["--quick", "--perception", "live"]))
+    assert config.perception == "live" and config.variant == "live"
+    assert eval_dir(Path("out/spray"), config) == Path("out/spray/eval_live")
+    assert outputs_dir(Path("out"), config) == Path("out/variants/live")
+    assert "perception" in EVALUATION_VARIANT_FIELDS
+    assert BenchmarkConfig(oracle_tracking=True, perception="live").variant == "oracle_live"
+    assert "live perception" in reports.variant_line(config.to_dict())
+    with pytest.raises(ValueError, match="--perception must be 'truth' or 'live'"):
+        BenchmarkConfig(perception="rig")
