@@ -781,3 +781,25 @@ def test_baseline_rollout_replaying_the_oracle_reaches_the_oracles_success(quick
     fractions = np.asarray(rec["visible_fraction"])
     assert rec["success_object_seen"] == bool(rec["task_achieved"] and np.all(fractions > 0))
     assert rec["success"] == bool(rec["task_achieved"] and np.all(fractions >= rec["in_view_threshold"]))
+
+
+def test_live_perception_is_an_evaluation_variant():
+    """``--perception live`` evaluates a folder's policies with the live tracker's flow, in its own
+    ``eval_live/`` and ``variants/live/``; a folder's config.json keeps the truth."""
+    from lerobot_egoavflow.experiments.benchmark.cli import build_parser, config_from_args
+    from lerobot_egoavflow.experiments.benchmark.config import (
+        EVALUATION_VARIANT_FIELDS,
+        BenchmarkConfig,
+        eval_dir,
+        outputs_dir,
+    )
+
+    config = config_from_args(build_parser().parse_args(["--quick", "--perception", "live"]))
+    assert config.perception == "live" and config.variant == "live"
+    assert eval_dir(Path("out/spray"), config) == Path("out/spray/eval_live")
+    assert outputs_dir(Path("out"), config) == Path("out/variants/live")
+    assert "perception" in EVALUATION_VARIANT_FIELDS
+    assert BenchmarkConfig(oracle_tracking=True, perception="live").variant == "oracle_live"
+    assert "live perception" in reports.variant_line(config.to_dict())
+    with pytest.raises(ValueError, match="--perception must be 'truth' or 'live'"):
+        BenchmarkConfig(perception="rig")
