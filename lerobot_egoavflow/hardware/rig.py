@@ -7,11 +7,16 @@ arms' joint targets; before either arm moves, :class:`RigGuard` checks both toge
 between the arms' posed meshes included, and a refused pair holds both arms at their last safe
 targets. The extrinsics (both bases in the marker frame, the D435 on the Z1's flange) come from
 ``egoavflow-calibrate`` and live in LeRobot's calibration file of this robot.
+
+Under ``lerobot-rollout`` the EgoAVFlow policy's rig steps (``processor_egoavflow``) turn these
+features into the policy's and its plan into these actions; after each send the rig closes that tick
+(:func:`finish_rig_tick`), which logs the tick's timing.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,6 +27,7 @@ from lerobot.robots import Robot, RobotConfig
 
 from lerobot_egoavflow.hardware.widowx_ai import ARM_JOINTS, WidowXAI, WidowXAIConfig
 from lerobot_egoavflow.hardware.z1 import Z1, Z1Config
+from lerobot_egoavflow.policies.egoavflow.processor_egoavflow import finish_rig_tick
 from lerobot_egoavflow.robots import Z1_D435, RobotKinematics, get_robot_config
 from lerobot_egoavflow.robots.calibration import CalibrationError, RigCalibration
 from lerobot_egoavflow.robots.guards import ArmGuard, ArmGuardConfig, RigGuard, SafeTargets
@@ -73,6 +79,8 @@ class EgoAVFlowRig(Robot):
         self.cameras = {}
         self.safe: SafeTargets | None = None
         self.last_refusals = []
+        self.refusal_count = 0  # commands refused since connect
+        self._observe_s = 0.0  # duration of the last get_observation
 
     # LeRobot keeps motor calibrations in this file; the rig keeps its extrinsics there instead.
     def _load_calibration(self, fpath=None) -> None:
@@ -179,12 +187,14 @@ class EgoAVFlowRig(Robot):
         return np.linalg.inv(kin.forward(Z1_D435.home, link="link06")[0]) @ kin.forward(Z1_D435.home)[0]
 
     def get_observation(self) -> dict:
+        start = time.perf_counter()
         obs = {f"widowx.{k}": v for k, v in self.widowx.get_observation().items()}
         obs.update({f"z1.{k}": v for k, v in self.z1.get_observation().items()})
         for key, cam in self.cameras.items():
             obs[key] = cam.async_read()
             if f"{key}.depth" in self._camera_features:
                 obs[f"{key}.depth"] = cam.read_depth()
+        self._observe_s = time.perf_counter() - start
         return obs
 
     def send_action(self, action: dict[str, float]) -> dict[str, float]:
@@ -192,6 +202,7 @@ class EgoAVFlowRig(Robot):
         missing = [k for k in self.action_features if k not in action]
         if missing:
             raise KeyError(f"{self}: action lacks {missing}")
+        start = time.perf_counter()
         q = {
             "widowx": np.array([action[f"widowx.{j}.pos"] for j in ARM_JOINTS]),
             "z1": np.array([action[f"z1.{j}.pos"] for j in Z1_D435.joint_names]),
@@ -202,6 +213,10 @@ class EgoAVFlowRig(Robot):
         z1_action = {f"{j}.pos": float(v) for j, v in zip(Z1_D435.joint_names, q_send["z1"], strict=True)}
         sent_z1 = self.z1.send_action(z1_action)
         sent_wx = self.widowx.send_action(wx_action)
+        self.refusal_count += len(self.last_refusals)
+        finish_rig_tick(
+            self.id, self._observe_s, time.perf_counter() - start, tuple(map(str, self.last_refusals))
+        )
         return {
             **{f"widowx.{k}": v for k, v in sent_wx.items()},
             **{f"z1.{k}": v for k, v in sent_z1.items()},
