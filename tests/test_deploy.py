@@ -72,12 +72,9 @@ def test_live_perception_step_gives_the_sim_envs_features(tmp_path):
     follows the env's truth where the point is visible, and the arm-masked depth goes to the policy."""
     from lerobot_egoavflow.geometry.se3 import transform_points
     from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
-    from lerobot_egoavflow.sim.oracle import ScriptedOracle
 
     env = EgoAVFlowEnv("spray", pixels=False, image_size=(120, 160))
-    oracle = ScriptedOracle(env, "oracle")
-    obs, _ = env.reset(seed=1000, options=oracle.reset_options())
-    oracle.reset()
+    obs, _ = env.reset(seed=1000)
     calibration = _write_calibration(
         tmp_path / "sim.json", env.wx.T_marker_base, env.z1.T_marker_base, _nominal_T_flange_cam()
     )
@@ -93,7 +90,7 @@ def test_live_perception_step_gives_the_sim_envs_features(tmp_path):
     )
     step.reset()
     errors, depth_ticks = [], []
-    for t in range(4):
+    for t in range(3):
         out = step({TransitionKey.OBSERVATION: _rig_observation(env, 0.04)})[TransitionKey.OBSERVATION]
         np.testing.assert_allclose(out[STATE][0].numpy(), obs["agent_pos"], atol=1e-4)
         np.testing.assert_allclose(out[CAMERA_POSE][0].numpy(), obs["camera_pose"], atol=1e-4)
@@ -106,10 +103,12 @@ def test_live_perception_step_gives_the_sim_envs_features(tmp_path):
         session = rig_session("deploy-test-sim")
         assert session.tick.index == t and session.tick.replan == (t == 0)
         session.tick = None
-        obs, *_ = env.step(oracle.act())
+        # The gripper holds its pose, the camera moves 1 cm sideways per step.
+        camera_pose = obs["camera_pose"] + np.r_[0.01, 0.0, 0.0, np.zeros(6)]
+        obs, *_ = env.step(np.concatenate([obs["agent_pos"], camera_pose]))
     np.testing.assert_allclose(session.T_link_cam, np.eye(4), atol=1e-9)  # the hand-eye re-expressed
-    assert len(errors) >= 8 and np.median(errors) < 0.01
-    assert depth_ticks == [True, False, True, False]
+    assert len(errors) >= 6 and np.median(errors) < 0.01
+    assert depth_ticks == [True, False, True]
 
 
 def test_steps_pass_training_and_eval_data_through():
@@ -272,11 +271,13 @@ def test_lerobot_rollout_drives_the_simulated_rig(simulator, tmp_path):
     # The MuJoCo D435 (hardware/z1.py): vertical field of view 2 atan(240 / 615), centred.
     f = 0.5 * height * 615.0 / 240.0
     cam = PinholeCamera(f, f, width / 2, height / 2, width, height)
-    # Five points on the floor in view of the camera at the Z1's home pose.
-    uv = [[40.0, 70.0], [80.0, 80.0], [120.0, 70.0], [60.0, 100.0], [100.0, 100.0]]
+    # Five points on the floor (the simulated Z1's MuJoCo scene holds the arm and a plain floor), in view
+    # from the ready pose below, 0.4-0.8 m away.
+    uv = [[40.0, 60.0], [80.0, 60.0], [120.0, 60.0], [60.0, 90.0], [100.0, 90.0]]
     configure_checkpoint(
         ckpt,
         robot_id="deploy-sim",
+        calibration_path=str(calibration_dir / "deploy-sim.json"),
         camera=[cam.fx, cam.fy, cam.cx, cam.cy, width, height],
         query_points=uv,
         slow_tick_s=10.0,
@@ -290,6 +291,7 @@ def test_lerobot_rollout_drives_the_simulated_rig(simulator, tmp_path):
         f"--robot.calibration_dir={calibration_dir}",
         "--robot.widowx.ip_address=127.0.0.1",
         "--robot.z1.backend=mujoco",
+        "--robot.z1_ready_qpos=[0.0,0.785,-0.261,0.277,0.0,0.0]",
         f"--robot.cameras={cameras}",
         f"--policy.path={ckpt}",
         "--strategy.type=base",

@@ -27,7 +27,7 @@ from lerobot.robots import Robot, RobotConfig
 
 from lerobot_egoavflow.hardware.widowx_ai import ARM_JOINTS, WidowXAI, WidowXAIConfig
 from lerobot_egoavflow.hardware.z1 import Z1, Z1Config
-from lerobot_egoavflow.policies.egoavflow.processor_egoavflow import finish_rig_tick
+from lerobot_egoavflow.policies.egoavflow.processor_egoavflow import finish_rig_tick, register_rig_step_caps
 from lerobot_egoavflow.robots import Z1_D435, RobotKinematics, get_robot_config
 from lerobot_egoavflow.robots.calibration import CalibrationError, RigCalibration
 from lerobot_egoavflow.robots.guards import ArmGuard, ArmGuardConfig, RigGuard, SafeTargets
@@ -57,6 +57,10 @@ class EgoAVFlowRigConfig(RobotConfig):
     min_clearance_m: float = 0.05
     # Log every command instead of sending it, for both arms.
     dry_run: bool = False
+    # Z1 joints (rad) the camera arm moves to on connect, in guarded steps over `ready_time_s` (e.g. a
+    # view of the workspace before a rollout); None: both arms stay where they are.
+    z1_ready_qpos: list[float] | None = None
+    ready_time_s: float = 2.0
 
 
 class EgoAVFlowRig(Robot):
@@ -147,6 +151,8 @@ class EgoAVFlowRig(Robot):
             for cam in self.cameras.values():
                 cam.connect()
             self.configure()
+            if self.config.z1_ready_qpos is not None:
+                self._move_z1_to_ready()
         except BaseException:
             self.disconnect()  # leave nothing half connected
             raise
@@ -171,6 +177,22 @@ class EgoAVFlowRig(Robot):
         )
         q = self._joints()
         self.safe = SafeTargets(guard, q)
+        # The policy's joint-target step keeps its steps under these caps.
+        register_rig_step_caps(self.id, {name: g.max_step for name, g in guard.arms.items()})
+
+    def _move_z1_to_ready(self) -> None:
+        """Ramp the Z1 to ``z1_ready_qpos`` through its guards, then restart the rig's safe targets."""
+        q_goal = np.asarray(self.config.z1_ready_qpos, dtype=np.float64)
+        if q_goal.shape != (len(Z1_D435.joint_names),):
+            raise ValueError(f"{self}: z1_ready_qpos must have 6 values, got {q_goal}")
+        q_now = self._joints()["z1"]
+        steps = max(1, int(np.ceil(self.config.ready_time_s / self.config.z1.goal_time_s)))
+        for s in range(1, steps + 1):
+            q = q_now + (q_goal - q_now) * s / steps
+            self.z1.send_action({f"{j}.pos": float(v) for j, v in zip(Z1_D435.joint_names, q, strict=True)})
+            if self.z1.last_refusals:
+                raise RuntimeError(f"{self}: the move to z1_ready_qpos was refused: {self.z1.last_refusals}")
+        self.configure()
 
     def _joints(self) -> dict[str, np.ndarray]:
         wx, z1 = self.widowx.get_observation(), self.z1.get_observation()

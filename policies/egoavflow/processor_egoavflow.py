@@ -271,6 +271,13 @@ class RigSession:
 
 
 _SESSIONS: dict[str, RigSession] = {}
+# Each rig's guard caps per arm (rad per command), registered by the rig when it connects.
+_RIG_STEP_CAPS: dict[str, dict[str, np.ndarray]] = {}
+
+
+def register_rig_step_caps(robot_id: str | None, caps: dict[str, np.ndarray]) -> None:
+    """The rig's per-arm joint step caps (its guards'), which the joint targets then stay under."""
+    _RIG_STEP_CAPS[_session_key(robot_id)] = {k: np.asarray(v, dtype=np.float64) for k, v in caps.items()}
 
 
 def _session_key(robot_id: str | None) -> str:
@@ -522,10 +529,10 @@ class EgoAVFlowJointTargetsStep(ProcessorStep):
     # Gripper carriage positions (m) commanded for open and closed (the rig's widowx settings).
     gripper_open_m: float = 0.04
     gripper_closed_m: float = 0.0
-    # Each joint moves at most this share of its velocity limit x control_period_s from the measured
-    # joints (the rig's guard refuses steps beyond the full cap).
+    # Each joint moves at most this share of the rig guard's step cap (registered by the rig; else the
+    # velocity limit x control_period_s) from the measured joints; the guard refuses the full cap.
     max_step_fraction: float = 0.8
-    # The control period, s (the paper's 4 Hz).
+    # The control period, s (the paper's 4 Hz), for the cap without a registered rig.
     control_period_s: float = 0.25
 
     def get_config(self) -> dict[str, Any]:
@@ -563,9 +570,10 @@ class EgoAVFlowJointTargetsStep(ProcessorStep):
             result = kinematics.inverse(T_base_link[None], q_now[None])
             if not result.converged[0]:
                 unreachable.append(arm)  # the reachable pose nearest to the plan, as the sim env does
-            cap = (
-                self.max_step_fraction * np.asarray(kinematics.config.velocity_limits) * self.control_period_s
-            )
+            cap = _RIG_STEP_CAPS.get(session.key, {}).get(arm)
+            if cap is None:
+                cap = self.control_period_s * np.asarray(kinematics.config.velocity_limits)
+            cap = self.max_step_fraction * cap
             q_out[arm] = q_now + np.clip(result.q[0] - q_now, -cap, cap)
         tick.unreachable = tuple(unreachable)
         closed = float(np.asarray(command).reshape(-1)[0] >= 0.5)
