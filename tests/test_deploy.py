@@ -108,7 +108,7 @@ def test_live_perception_step_gives_the_sim_envs_features(tmp_path):
         obs, *_ = env.step(np.concatenate([obs["agent_pos"], camera_pose]))
     np.testing.assert_allclose(session.T_link_cam, np.eye(4), atol=1e-9)  # the hand-eye re-expressed
     assert len(errors) >= 6 and np.median(errors) < 0.01
-    assert depth_ticks == [True, False, True]
+    assert depth_ticks == [True, True, False]  # the first tick, then halfway between replans
 
 
 def test_steps_pass_training_and_eval_data_through():
@@ -242,7 +242,7 @@ def simulator(tmp_path):
         yield proc
 
 
-ROLLOUT_TICKS = re.compile(r"deploy-sim tick (\d+)")
+ROLLOUT_TICKS = re.compile(r"deploy-sim tick (\d+)(?: \(replan\))?:")
 
 
 @pytest.mark.slow
@@ -283,7 +283,8 @@ def test_lerobot_rollout_drives_the_simulated_rig(simulator, tmp_path):
         slow_tick_s=10.0,
     )
     cameras = json.dumps({"d435": {"type": "egoavflow_mujoco", "width": width, "height": height}})
-    duration_s = 6
+    # The first replan builds the policy's view planner (several seconds on two busy cores).
+    duration_s = 60
     cmd = [
         shutil.which("lerobot-rollout", path=os.path.dirname(sys.executable)) or "lerobot-rollout",
         "--robot.type=egoavflow_rig",
@@ -309,9 +310,16 @@ def test_lerobot_rollout_drives_the_simulated_rig(simulator, tmp_path):
     log = run.stdout + run.stderr
     assert run.returncode == 0, log[-4000:]
     ticks = [int(t) for t in ROLLOUT_TICKS.findall(log)]
-    assert len(ticks) >= 4 and ticks == list(range(len(ticks))), log[-4000:]
+    assert len(ticks) >= 6 and ticks == list(range(len(ticks))), log[-4000:]
     assert "(replan)" in log and "replan at tick 4" in log
-    assert "refused" not in log, log[-4000:]  # every command the policy produced passed the guards
+    # No safe command is refused: the joint targets are within the limits and under the step cap by
+    # construction. The tiny policy's plans may bring the arms too close: those the rig refuses, with
+    # the distance it measured.
+    refusals = re.findall(r"refused: ([\w+]+): (\w+): ([^\n]*)", log)
+    assert all(check == "clearance" for _, check, _ in refusals), refusals
+    for _, _, reason in refusals:
+        apart, minimum = map(float, re.match(r"arms ([\d.]+) mm apart, minimum ([\d.]+) mm", reason).groups())
+        assert apart < minimum
     # The guards still hold on the same simulated rig: a Z1 target past its joint limit is refused.
     rig = EgoAVFlowRig(
         EgoAVFlowRigConfig(

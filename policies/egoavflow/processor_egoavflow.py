@@ -55,6 +55,7 @@ from lerobot_egoavflow.features import ACTION, ACTION_DIM, CAMERA_POSE, DEPTH, F
 from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.pose_vector import camera_pose9_to_transform, gripper_pose10_to_transform
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform
+from lerobot_egoavflow.robots.kinematics import IKConfig
 
 from .configuration_egoavflow import EgoAVFlowConfig
 
@@ -156,6 +157,9 @@ RIG_JOINT_FEATURES = (
     *(f"z1.{j}.pos" for j in Z1_JOINTS),
 )
 _WX, _GRIPPER, _Z1 = slice(0, 6), 6, slice(7, 13)
+# The rig's IK per tick: the warm start alone, then one round of random restarts only when it misses
+# (a plan step is close to the measured joints; unreachable goals must not cost the default's rounds).
+DEPLOY_IK = IKConfig(num_retries=4, rounds=1)
 GRIPPER_COMMAND_INDEX = 9  # p_t's open (0) / closed (1) entry
 
 
@@ -194,8 +198,8 @@ class RigSession:
         from lerobot_egoavflow.robots.calibration import RigCalibration
 
         self.key = key
-        self.widowx = RobotKinematics(get_robot_config(step.widowx_model))
-        self.z1 = RobotKinematics(Z1_D435)
+        self.widowx = RobotKinematics(get_robot_config(step.widowx_model), ik_config=DEPLOY_IK)
+        self.z1 = RobotKinematics(Z1_D435, ik_config=DEPLOY_IK)
         path = rig_calibration_path(step.robot_id, step.calibration_path)
         link = Z1_D435.camera_link
         if path.is_file():
@@ -214,6 +218,9 @@ class RigSession:
             self.T_marker_widowx_base = self.widowx.config.T_marker_base
             self.T_marker_z1_base = self.z1.config.T_marker_base
             self.T_link_cam = np.eye(4)
+        for kinematics in (self.widowx, self.z1):  # the solver's first call is slow: make it here
+            home = kinematics.config.home
+            kinematics.inverse(kinematics.forward(home), home[None])
         self.step = step
         self._perception_cls, self._perception_cfg = LivePerception, LivePerceptionConfig()
         self.perception: LivePerception | None = None
@@ -380,7 +387,8 @@ class EgoAVFlowLivePerceptionStep(ProcessorStep):
     # Gripper carriage positions (m) that mean open and closed (the rig's widowx gripper_open_m / _closed_m).
     gripper_open_m: float = 0.04
     gripper_closed_m: float = 0.0
-    # Hand the depth, both arms masked out, to the policy's scene TSDF every k-th tick; 0: never.
+    # Hand the depth, both arms masked out, to the policy's scene TSDF every k-th tick (and at the
+    # first); 0: never.
     integrate_every: int = 4
     # Ticks between replans (the policy's n_action_steps), for the per-replan log.
     n_action_steps: int = 12
@@ -400,7 +408,11 @@ class EgoAVFlowLivePerceptionStep(ProcessorStep):
         return asdict(self)
 
     def reset(self) -> None:
+        """A new episode. With a rig connected in this process (it registered its guard caps), the
+        session is built here, before the control loop, so its set-up does not delay the first tick."""
         session = rig_session(self.robot_id)
+        if session is None and _session_key(self.robot_id) in _RIG_STEP_CAPS:
+            session = self._session()
         if session is not None:
             session.reset()
 
@@ -470,7 +482,9 @@ class EgoAVFlowLivePerceptionStep(ProcessorStep):
         for key in (STATE, FLOW, CAMERA_POSE):
             new_obs[key] = torch.as_tensor(out[key])[None]
         T_marker_cam = perception.T_marker_cam(q_z1)
-        if self.integrate_every > 0 and session.ticks % self.integrate_every == 0:
+        # Fused at the episode's first tick, then halfway between replans (spreading the two costs).
+        k = self.integrate_every
+        if k > 0 and (session.ticks == 0 or session.ticks % k == k // 2):
             from lerobot_egoavflow.perception.live_scene import LiveSceneConfig, robot_mask
 
             cfg = LiveSceneConfig()
