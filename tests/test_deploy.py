@@ -5,6 +5,7 @@ answers (the simulation's own features, forward kinematics), and the whole loop 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import shutil
@@ -12,6 +13,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -147,7 +149,7 @@ def _session_with_tick(robot_id: str, tmp_path: Path, q_wx: np.ndarray, q_z1: np
     return session
 
 
-def test_joint_targets_reach_the_planned_poses(tmp_path):
+def test_joint_targets_reach_the_planned_poses(tmp_path, caplog):
     """A plan made by FK of known joints: IK from nearby measured joints lands on the planned poses
     (a calibrated hand-eye off the model's mount included); the gripper command maps to the carriages."""
     wx, z1 = get_robot_config("widowx_ai"), Z1_D435
@@ -163,6 +165,9 @@ def test_joint_targets_reach_the_planned_poses(tmp_path):
         [gripper_pose10_from_transform(T_marker_gripper, 1.0), camera_pose9_from_transform(T_marker_cam)]
     )
     step = EgoAVFlowJointTargetsStep(robot_id="deploy-test-ik", gripper_closed_m=0.005)
+    plan = SimpleNamespace(reward=torch.tensor([0.625]))
+    session.step.attach_policy(SimpleNamespace(last_plan=plan))  # as egoavflow-deploy does
+    caplog.set_level(logging.INFO, logger="lerobot_egoavflow.policies.egoavflow.processor_egoavflow")
     out = step({TransitionKey.ACTION: torch.as_tensor(action, dtype=torch.float32)[None]})[
         TransitionKey.ACTION
     ]
@@ -175,8 +180,12 @@ def test_joint_targets_reach_the_planned_poses(tmp_path):
         np.testing.assert_allclose(T[:3, :3], T_goal[:3, :3], atol=2e-2)
     assert session.tick.ik_s is not None and session.tick.unreachable == ()
     assert session.gripper_closed == 1.0
+    assert "replan at tick 0: plan visibility reward 0.625" in caplog.text
     timing = finish_rig_tick("deploy-test-ik", 0.001, 0.002)
     assert timing["send_s"] == 0.002 and session.tick is None
+    assert re.search(
+        r"deploy-test-ik tick 0 \(replan\): observe 1 ms, perception 10 ms, .* send 2 ms", caplog.text
+    )
     assert finish_rig_tick("deploy-test-ik", 0.001, 0.002) is None  # nothing in flight
 
 
@@ -318,7 +327,9 @@ def test_lerobot_rollout_drives_the_simulated_rig(simulator, tmp_path):
     refusals = re.findall(r"refused: ([\w+]+): (\w+): ([^\n]*)", log)
     assert all(check == "clearance" for _, check, _ in refusals), refusals
     for _, _, reason in refusals:
-        apart, minimum = map(float, re.match(r"arms ([\d.]+) mm apart, minimum ([\d.]+) mm", reason).groups())
+        apart, minimum = map(
+            float, re.match(r"arms (-?[\d.]+) mm apart, minimum ([\d.]+) mm", reason).groups()
+        )
         assert apart < minimum
     # The guards still hold on the same simulated rig: a Z1 target past its joint limit is refused.
     rig = EgoAVFlowRig(
@@ -334,6 +345,8 @@ def test_lerobot_rollout_drives_the_simulated_rig(simulator, tmp_path):
     try:
         obs = rig.get_observation()
         bad = {k: float(obs[k]) for k in RIG_JOINT_FEATURES}
+        for j, lo, hi in zip(wx.joint_names, wx.lower, wx.upper, strict=True):  # the measured rest pose
+            bad[f"widowx.{j}.pos"] = float(np.clip(bad[f"widowx.{j}.pos"], lo, hi))  # may sit 1e-4 outside
         bad["z1.joint3.pos"] = 0.3
         rig.send_action(bad)
         assert [(r.arm, r.check) for r in rig.last_refusals] == [("z1", "joint_limits")]
