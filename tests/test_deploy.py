@@ -189,6 +189,25 @@ def test_joint_targets_reach_the_planned_poses(tmp_path, caplog):
     assert finish_rig_tick("deploy-test-ik", 0.001, 0.002) is None  # nothing in flight
 
 
+def test_a_rerun_recording_on_request(tmp_path):
+    pytest.importorskip("rerun")
+    wx, z1 = get_robot_config("widowx_ai"), Z1_D435
+    session = _session_with_tick("deploy-test-rerun", tmp_path, wx.home, z1.home, _nominal_T_flange_cam())
+    session.step.rerun_path = str(tmp_path / "run.rrd")
+    action = np.concatenate(
+        [
+            gripper_pose10_from_transform(wx.T_marker_base @ RobotKinematics(wx).forward(wx.home)[0], 0.0),
+            camera_pose9_from_transform(z1.T_marker_base @ RobotKinematics(z1).forward(z1.home)[0]),
+        ]
+    )
+    EgoAVFlowJointTargetsStep(robot_id="deploy-test-rerun")(
+        {TransitionKey.ACTION: torch.as_tensor(action)[None]}
+    )
+    finish_rig_tick("deploy-test-rerun", 0.001, 0.002)
+    session.recording.flush()
+    assert (tmp_path / "run.rrd").stat().st_size > 0
+
+
 def test_joint_targets_stay_under_the_guards_step_cap(tmp_path):
     wx, z1 = get_robot_config("widowx_ai"), Z1_D435
     q_wx_now, q_z1_now = wx.home.copy(), z1.home.copy()

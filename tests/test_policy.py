@@ -132,12 +132,14 @@ def test_lerobot_resolves_config_policy_and_processors():
     assert isinstance(pre, DataProcessorPipeline) and isinstance(post, DataProcessorPipeline)
     names = [type(step).__name__ for step in pre.steps] + [type(step).__name__ for step in post.steps]
     assert names == [
+        "EgoAVFlowLivePerceptionStep",  # the rig steps (docs/deploy.md), inactive outside a rig
         "RenameObservationsProcessorStep",
         "AddBatchDimensionProcessorStep",
         "DeviceProcessorStep",
         "NormalizerProcessorStep",
         "UnnormalizerProcessorStep",
         "DeviceProcessorStep",
+        "EgoAVFlowJointTargetsStep",
     ]
 
 
