@@ -259,6 +259,16 @@ def test_new_checkpoints_carry_the_rig_steps_and_they_round_trip(tmp_path):
         configure_checkpoint(ckpt, query_pointz=[[1, 2]])
 
 
+def test_egoavflow_deploy_takes_lerobot_rollouts_arguments(monkeypatch, capsys):
+    from lerobot_egoavflow.deploy import rollout
+
+    monkeypatch.setattr(sys, "argv", ["egoavflow-deploy", "--help"])
+    with pytest.raises(SystemExit) as exit_info:
+        rollout.deploy()
+    assert exit_info.value.code == 0
+    assert "--strategy" in capsys.readouterr().out
+
+
 # ------------------------------------------------------------------------------------ end to end
 @pytest.fixture
 def simulator(tmp_path):

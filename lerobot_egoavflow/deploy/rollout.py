@@ -5,8 +5,8 @@ LeRobot's rollout keeps the policy to itself and a processor step sees only obse
 so under plain ``lerobot-rollout`` the per-replan log has the realised visibility only.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: LeRobot's parser.wrap reads the config class from the
+# annotation object.
 import logging
 
 from lerobot.configs import parser

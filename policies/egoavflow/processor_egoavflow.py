@@ -32,7 +32,6 @@ tick there after sending (:func:`finish_rig_tick`), which logs the tick's timing
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import asdict, dataclass
@@ -656,12 +655,3 @@ def add_live_steps(
     perception, targets = make_egoavflow_live_steps(config, **settings)
     preprocessor.steps = [perception, *(s for s in preprocessor.steps if not isinstance(s, type(perception)))]
     postprocessor.steps = [*(s for s in postprocessor.steps if not isinstance(s, type(targets))), targets]
-
-
-def live_step_settings(pipeline_json: str | Path) -> dict[str, Any]:
-    """The perception step's saved settings in a ``policy_preprocessor.json`` ({} when it has none)."""
-    data = json.loads(Path(pipeline_json).read_text())
-    for entry in data.get("steps", []):
-        if entry.get("registry_name") == "egoavflow_live_perception":
-            return dict(entry.get("config", {}))
-    return {}
