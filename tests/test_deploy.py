@@ -354,7 +354,7 @@ def test_lerobot_rollout_drives_the_simulated_rig(simulator, tmp_path):
     # construction. The tiny policy's plans may bring the arms too close: those the rig refuses, with
     # the distance it measured.
     refusals = re.findall(r"refused: ([\w+]+): (\w+): ([^\n]*)", log)
-    assert all(check == "clearance" for _, check, _ in refusals), refusals
+    assert [r for r in refusals if r[1] != "clearance"] == []
     for _, _, reason in refusals:
         apart, minimum = map(
             float, re.match(r"arms (-?[\d.]+) mm apart, minimum ([\d.]+) mm", reason).groups()

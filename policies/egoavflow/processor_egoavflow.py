@@ -235,6 +235,7 @@ class RigSession:
         self.ticks = 0
         self.gripper_closed: float | None = None
         self.plan_visible: list[float] = []  # visibility of each tick executed from the current plan
+        self.last_targets: dict[str, np.ndarray] = {}  # the joint targets sent last tick, per arm
 
     def live_perception(self, image_width: int):
         """The tracker for this image size (the configured intrinsics scaled to it)."""
@@ -587,7 +588,14 @@ class EgoAVFlowJointTargetsStep(ProcessorStep):
             if cap is None:
                 cap = self.control_period_s * np.asarray(kinematics.config.velocity_limits)
             cap = self.max_step_fraction * cap
-            q_out[arm] = q_now + np.clip(result.q[0] - q_now, -cap, cap)
+            # The guard measures the step from the joints at send time, somewhere between this tick's
+            # measurement and the last target the arm is still moving to: stay within the cap of both.
+            lo, hi = q_now - cap, q_now + cap
+            previous = session.last_targets.get(arm)
+            if previous is not None and np.all(np.abs(previous - q_now) <= 2 * cap):
+                lo, hi = np.maximum(lo, previous - cap), np.minimum(hi, previous + cap)
+            q_out[arm] = np.clip(result.q[0], lo, hi)
+        session.last_targets = {arm: q.copy() for arm, q in q_out.items()}
         tick.unreachable = tuple(unreachable)
         closed = float(np.asarray(command).reshape(-1)[0] >= 0.5)
         session.gripper_closed = closed
