@@ -350,6 +350,9 @@ def test_lerobot_rollout_drives_the_simulated_rig(simulator, tmp_path):
     ticks = [int(t) for t in ROLLOUT_TICKS.findall(log)]
     assert len(ticks) >= 6 and ticks == list(range(len(ticks))), log[-4000:]
     assert "(replan)" in log and "replan at tick 4" in log
+    phases = ("observe", "perception", "policy", "IK", "send", "total")
+    ms = np.array(re.findall(", ".join(rf"{p} (\d+) ms" for p in phases), log), dtype=float)
+    print("median tick, ms:", dict(zip(phases, np.median(ms[1:], axis=0).tolist(), strict=True)))
     # No safe command is refused: the joint targets are within the limits and under the step cap by
     # construction. The tiny policy's plans may bring the arms too close: those the rig refuses, with
     # the distance it measured.
