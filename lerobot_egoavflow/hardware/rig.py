@@ -7,11 +7,16 @@ arms' joint targets; before either arm moves, :class:`RigGuard` checks both toge
 between the arms' posed meshes included, and a refused pair holds both arms at their last safe
 targets. The extrinsics (both bases in the marker frame, the D435 on the Z1's flange) come from
 ``egoavflow-calibrate`` and live in LeRobot's calibration file of this robot.
+
+Under ``lerobot-rollout`` the EgoAVFlow policy's rig steps (``processor_egoavflow``) turn these
+features into the policy's and its plan into these actions; after each send the rig closes that tick
+(:func:`finish_rig_tick`), which logs the tick's timing.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,6 +27,7 @@ from lerobot.robots import Robot, RobotConfig
 
 from lerobot_egoavflow.hardware.widowx_ai import ARM_JOINTS, WidowXAI, WidowXAIConfig
 from lerobot_egoavflow.hardware.z1 import Z1, Z1Config
+from lerobot_egoavflow.policies.egoavflow.processor_egoavflow import finish_rig_tick, register_rig_step_caps
 from lerobot_egoavflow.robots import Z1_D435, RobotKinematics, get_robot_config
 from lerobot_egoavflow.robots.calibration import CalibrationError, RigCalibration
 from lerobot_egoavflow.robots.guards import ArmGuard, ArmGuardConfig, RigGuard, SafeTargets
@@ -51,6 +57,10 @@ class EgoAVFlowRigConfig(RobotConfig):
     min_clearance_m: float = 0.05
     # Log every command instead of sending it, for both arms.
     dry_run: bool = False
+    # Z1 joints (rad) the camera arm moves to on connect, in guarded steps over `ready_time_s` (e.g. a
+    # view of the workspace before a rollout); None: both arms stay where they are.
+    z1_ready_qpos: list[float] | None = None
+    ready_time_s: float = 2.0
 
 
 class EgoAVFlowRig(Robot):
@@ -73,6 +83,8 @@ class EgoAVFlowRig(Robot):
         self.cameras = {}
         self.safe: SafeTargets | None = None
         self.last_refusals = []
+        self.refusal_count = 0  # commands refused since connect
+        self._observe_s = 0.0  # duration of the last get_observation
 
     # LeRobot keeps motor calibrations in this file; the rig keeps its extrinsics there instead.
     def _load_calibration(self, fpath=None) -> None:
@@ -139,6 +151,8 @@ class EgoAVFlowRig(Robot):
             for cam in self.cameras.values():
                 cam.connect()
             self.configure()
+            if self.config.z1_ready_qpos is not None:
+                self._move_z1_to_ready()
         except BaseException:
             self.disconnect()  # leave nothing half connected
             raise
@@ -163,6 +177,22 @@ class EgoAVFlowRig(Robot):
         )
         q = self._joints()
         self.safe = SafeTargets(guard, q)
+        # The policy's joint-target step keeps its steps under these caps.
+        register_rig_step_caps(self.id, {name: g.max_step for name, g in guard.arms.items()})
+
+    def _move_z1_to_ready(self) -> None:
+        """Ramp the Z1 to ``z1_ready_qpos`` through its guards, then restart the rig's safe targets."""
+        q_goal = np.asarray(self.config.z1_ready_qpos, dtype=np.float64)
+        if q_goal.shape != (len(Z1_D435.joint_names),):
+            raise ValueError(f"{self}: z1_ready_qpos must have 6 values, got {q_goal}")
+        q_now = self._joints()["z1"]
+        steps = max(1, int(np.ceil(self.config.ready_time_s / self.config.z1.goal_time_s)))
+        for s in range(1, steps + 1):
+            q = q_now + (q_goal - q_now) * s / steps
+            self.z1.send_action({f"{j}.pos": float(v) for j, v in zip(Z1_D435.joint_names, q, strict=True)})
+            if self.z1.last_refusals:
+                raise RuntimeError(f"{self}: the move to z1_ready_qpos was refused: {self.z1.last_refusals}")
+        self.configure()
 
     def _joints(self) -> dict[str, np.ndarray]:
         wx, z1 = self.widowx.get_observation(), self.z1.get_observation()
@@ -179,12 +209,14 @@ class EgoAVFlowRig(Robot):
         return np.linalg.inv(kin.forward(Z1_D435.home, link="link06")[0]) @ kin.forward(Z1_D435.home)[0]
 
     def get_observation(self) -> dict:
+        start = time.perf_counter()
         obs = {f"widowx.{k}": v for k, v in self.widowx.get_observation().items()}
         obs.update({f"z1.{k}": v for k, v in self.z1.get_observation().items()})
         for key, cam in self.cameras.items():
             obs[key] = cam.async_read()
             if f"{key}.depth" in self._camera_features:
                 obs[f"{key}.depth"] = cam.read_depth()
+        self._observe_s = time.perf_counter() - start
         return obs
 
     def send_action(self, action: dict[str, float]) -> dict[str, float]:
@@ -192,6 +224,7 @@ class EgoAVFlowRig(Robot):
         missing = [k for k in self.action_features if k not in action]
         if missing:
             raise KeyError(f"{self}: action lacks {missing}")
+        start = time.perf_counter()
         q = {
             "widowx": np.array([action[f"widowx.{j}.pos"] for j in ARM_JOINTS]),
             "z1": np.array([action[f"z1.{j}.pos"] for j in Z1_D435.joint_names]),
@@ -202,6 +235,10 @@ class EgoAVFlowRig(Robot):
         z1_action = {f"{j}.pos": float(v) for j, v in zip(Z1_D435.joint_names, q_send["z1"], strict=True)}
         sent_z1 = self.z1.send_action(z1_action)
         sent_wx = self.widowx.send_action(wx_action)
+        self.refusal_count += len(self.last_refusals)
+        finish_rig_tick(
+            self.id, self._observe_s, time.perf_counter() - start, tuple(map(str, self.last_refusals))
+        )
         return {
             **{f"widowx.{k}": v for k, v in sent_wx.items()},
             **{f"z1.{k}": v for k, v in sent_z1.items()},
