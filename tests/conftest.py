@@ -16,3 +16,13 @@ def single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def raw_template(tmp_path_factory):
+    """The conversion tests' synthetic raw folder (``raw_template.py``), written once per session.
+
+    Read-only: a test copies episodes out of it (``raw_template.copy_raw``) before changing them."""
+    from raw_template import write_raw_template
+
+    return write_raw_template(tmp_path_factory.mktemp("raw_template"))

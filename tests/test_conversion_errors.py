@@ -17,28 +17,16 @@ from lerobot_egoavflow.conversion.convert import convert_episode
 from lerobot_egoavflow.conversion.dataset_writer import convert_raw_dir
 from lerobot_egoavflow.conversion.quality import REPORT_FILE
 from lerobot_egoavflow.conversion.raw_format import BoardSpec, RawFormatError, read_raw_episode
+from raw_template import N_FRAMES
+from raw_template import copy_raw as _copy
 
 from lerobot_egoavflow import features as feat
-from lerobot_egoavflow.sim.synthetic_recording import SyntheticConfig, write_synthetic_raw
-
-N_FRAMES = 10
-SMALL = SyntheticConfig(width=320)
 
 
 @pytest.fixture(scope="module")
-def template(tmp_path_factory):
+def template(raw_template):
     torch.set_num_threads(1)
-    raw = tmp_path_factory.mktemp("template")
-    write_synthetic_raw(raw, 3, N_FRAMES, seed=5, config=SMALL)
-    return raw
-
-
-def _copy(template: Path, dst: Path, episodes=("episode_000", "episode_001", "episode_002")) -> Path:
-    dst.mkdir(parents=True, exist_ok=True)
-    shutil.copy(template / "board.json", dst / "board.json")
-    for e in episodes:
-        shutil.copytree(template / e, dst / e)
-    return dst
+    return raw_template
 
 
 def _corrupt_missing_file(ep: Path) -> None:
@@ -108,11 +96,14 @@ def _corrupt_meta(ep: Path) -> None:
 
 CASES = {
     "missing_file": (_corrupt_missing_file, ["cotracker.npz | cotracker.pt", "missing file"]),
-    "frame_count": (_corrupt_frame_count, ["depth/", "has 9 frames, the colour stream 10"]),
+    "frame_count": (
+        _corrupt_frame_count,
+        ["depth/", f"has {N_FRAMES - 1} frames, the colour stream {N_FRAMES}"],
+    ),
     "slam_nan": (_corrupt_slam_nan, ["slam.txt", "pose", "NaN or inf", "frame 2"]),
     "tracks_inf": (_corrupt_tracks_inf, ["cotracker.npz", "tracks", "NaN or inf", "frame 4"]),
     "hand_nan": (_corrupt_hand_nan, ["hamer.npz", "keypoints_3d", "NaN or inf"]),
-    "no_board": (_corrupt_no_board, ["rgb", "board", "not detected in any of the 10 frames"]),
+    "no_board": (_corrupt_no_board, ["rgb", "board", f"not detected in any of the {N_FRAMES} frames"]),
     "zero_depth": (_corrupt_zero_depth, ["depth/", "all depth images are zero"]),
     "unreadable_image": (_corrupt_unreadable_image, ["rgb/000003.png", "unreadable image"]),
     "truncated_image": (_corrupt_truncated_image, ["depth/000005.png", "unreadable image"]),
@@ -219,6 +210,7 @@ def test_output_exists_or_interrupted_run_needs_resume(template, tmp_path, capsy
     assert main([*args[:-1], "--raw-dir", str(tmp_path / "nope")]) == 2
 
 
+@pytest.mark.slow  # four conversions with video and two dataset loads (~7 s)
 def test_interrupted_conversion_leaves_no_dataset_and_resume_finishes_it(template, tmp_path, monkeypatch):
     raw = _copy(template, tmp_path / "raw")
     out = tmp_path / "out"

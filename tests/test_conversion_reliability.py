@@ -23,27 +23,13 @@ import pytest
 import torch
 from lerobot_egoavflow.conversion.cli import main
 from lerobot_egoavflow.conversion.dataset_writer import _staging_dir, convert_raw_dir
-
-from lerobot_egoavflow.sim.synthetic_recording import SyntheticConfig, write_synthetic_raw
-
-N_FRAMES = 6
-SMALL = SyntheticConfig(width=320)
+from raw_template import copy_raw as _copy
 
 
 @pytest.fixture(scope="module")
-def template(tmp_path_factory):
+def template(raw_template):
     torch.set_num_threads(1)
-    raw = tmp_path_factory.mktemp("template")
-    write_synthetic_raw(raw, 4, N_FRAMES, seed=7, config=SMALL)
-    return raw
-
-
-def _copy(template: Path, dst: Path, episodes=("episode_000", "episode_001", "episode_002")) -> Path:
-    dst.mkdir(parents=True, exist_ok=True)
-    shutil.copy(template / "board.json", dst / "board.json")
-    for e in episodes:
-        shutil.copytree(template / e, dst / e)
-    return dst
+    return raw_template
 
 
 def _cli_args(raw: Path, out: Path, *extra: str) -> list[str]:

@@ -167,6 +167,7 @@ def test_live_flow_follows_the_simulation_truth():
     assert agreement >= 0.8
 
 
+@pytest.mark.slow  # builds and steps the MuJoCo task env (~16 s)
 def test_live_perception_state_and_camera_pose_match_the_simulation():
     """FK + hand-eye (identity: the sim's camera body is the optical frame) against MuJoCo's own poses."""
     from lerobot_egoavflow.perception.live_perception import GRIPPER_FRAME_OFFSET_M, LivePerception
@@ -205,6 +206,7 @@ def test_live_perception_state_and_camera_pose_match_the_simulation():
     assert out["observation.flow"].shape == (1, 4)
 
 
+@pytest.mark.slow  # builds and steps the MuJoCo task env (~16 s)
 def test_arm_mask_matches_the_rendered_arms_and_keeps_them_out_of_the_scene_mesh():
     """The Embree mask of both arms' posed URDF meshes against the renderer's own segmentation; fused
     masked depth leaves (almost) no surface on the arms, unmasked depth does."""
