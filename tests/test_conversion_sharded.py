@@ -109,10 +109,12 @@ def test_killed_sharded_run_resumes_and_equals_a_single_process_conversion(raw, 
     assert_same_dataset(out, reference)
 
 
-def test_a_bad_episode_fails_alone_and_the_other_shards_complete(raw, tmp_path):
+@pytest.mark.usefixtures("single_thread")
+def test_a_bad_episode_fails_alone_and_the_other_shards_complete(raw_template, tmp_path):
     bad_raw = tmp_path / "raw"
-    shutil.copytree(raw, bad_raw)
-    (bad_raw / "episode_005" / "cotracker.npz").unlink()
+    shutil.copytree(raw_template, bad_raw)
+    # Four episodes in three shards: episode_003 shares shard 0 with episode_000, which still converts.
+    (bad_raw / "episode_003" / "cotracker.npz").unlink()
     report_out = tmp_path / "ds"
     code = sharded.main(
         [
@@ -132,17 +134,18 @@ def test_a_bad_episode_fails_alone_and_the_other_shards_complete(raw, tmp_path):
     )
     assert code == 1
     report = read_report(report_out)
-    assert [e["episode"] for e in report["episodes"]] == [f"episode_{i:03d}" for i in range(8) if i != 5]
-    assert [s["episode"] for s in report["skipped"]] == ["episode_005"]
+    assert [e["episode"] for e in report["episodes"]] == ["episode_000", "episode_001", "episode_002"]
+    assert [s["episode"] for s in report["skipped"]] == ["episode_003"]
     assert "cotracker" in report["skipped"][0]["error"]
 
 
-def test_a_staging_folder_of_other_options_is_refused(raw, tmp_path):
+def test_a_staging_folder_of_other_options_is_refused(raw_template, tmp_path):
+    raw = raw_template
     out = tmp_path / "ds"
     plan, _, _ = sharded.plan_conversion(
         raw, REPO, out, sharded.ConversionOptions(), sharded.WriterOptions(video=False), shards=2
     )
-    assert plan.episodes_of(0) == [f"episode_{i:03d}" for i in range(0, 8, 2)]
+    assert plan.episodes_of(0) == ["episode_000", "episode_002"]
     with pytest.raises(sharded.ConversionError, match="other options"):
         sharded.plan_conversion(
             raw, REPO, out, sharded.ConversionOptions(), sharded.WriterOptions(), shards=2

@@ -71,6 +71,7 @@ def simulator(tmp_path):
         yield proc
 
 
+@pytest.mark.slow  # two trossen_arm_sim processes, serialised across checkouts by a lock
 def test_rig_drives_both_arms_and_holds_both_on_a_refusal(simulator, tmp_path, monkeypatch):
     from lerobot_egoavflow.hardware import WidowXAIConfig
     from lerobot_egoavflow.hardware.widowx_ai import ARM_JOINTS

@@ -40,6 +40,7 @@ def _action(q, gripper):
     }
 
 
+@pytest.mark.slow  # a trossen_arm_sim process, serialised across checkouts by a lock
 def test_widowx_ai_reaches_targets_grips_and_disconnects(simulator, tmp_path):
     robot = _robot(tmp_path)
     assert set(robot.observation_features) == {*(f"{j}.pos" for j in ARM_JOINTS), "gripper.pos"}
@@ -68,6 +69,7 @@ def test_widowx_ai_reaches_targets_grips_and_disconnects(simulator, tmp_path):
     robot.disconnect()
 
 
+@pytest.mark.slow  # a trossen_arm_sim process, serialised across checkouts by a lock
 def test_dry_run_logs_and_does_not_move(simulator, tmp_path, caplog):
     robot = _robot(tmp_path, dry_run=True)
     robot.connect()
@@ -83,6 +85,7 @@ def test_dry_run_logs_and_does_not_move(simulator, tmp_path, caplog):
         robot.disconnect()
 
 
+@pytest.mark.slow  # a trossen_arm_sim process, serialised across checkouts by a lock
 def test_killed_simulator_gives_a_clear_error_quickly(simulator, tmp_path):
     robot = _robot(tmp_path)
     robot.connect()

@@ -539,7 +539,7 @@ def test_depth_observations_build_the_scene_mesh():
 
 
 # ---------------------------------------------------------------- save / load
-@pytest.mark.parametrize("mode", ["prior", "svdd"])
+@pytest.mark.parametrize("mode", [pytest.param("prior", marks=pytest.mark.slow), "svdd"])  # prior: ~3 s
 def test_save_and_load_round_trip_gives_identical_actions(dataset_root, tmp_path, mode):
     if mode == "svdd":
         pytest.importorskip("lerobot_egoavflow.planning.svdd_sampler")
@@ -642,6 +642,7 @@ def test_svdd_replans_reuse_the_scene_bvh_and_warm_start_ik(dataset_root):
         np.testing.assert_array_equal(q_init, q_first)
 
 
+@pytest.mark.slow  # six SVDD plans with the robot mesh's IK (~3 s)
 def test_svdd_plans_do_not_depend_on_the_episodes_before(dataset_root):
     """After ``reset()`` a replan is a function of its inputs and generator: the robot mesh's IK
     restarts do not carry a random stream over from earlier episodes."""

@@ -99,6 +99,7 @@ def test_sampled_chunks_reproduce_the_training_trajectories(trained_small_policy
     assert error < 0.3 * mean_baseline
 
 
+@pytest.mark.slow  # every item of LeRobot's __getitem__ against the cache (~5 s)
 def test_frame_cache_serves_exactly_lerobots_items(tmp_path):
     """The in-memory training view gives every item LeRobot's ``__getitem__`` gives (windows clamped
     to the episode, padding masks, task string)."""

@@ -136,6 +136,7 @@ def test_recorded_episode_converts_like_the_canonical_one(recorded):
     assert cam.max() < 0.002 and grip.max() < 0.005, (cam.max(), grip.max())
 
 
+@pytest.mark.slow  # a recorder subprocess played at the recorded pace
 def test_ctrl_c_leaves_a_complete_episode(recorded, tmp_path):
     """SIGINT while recording (played at the recorded pace): every written frame has colour and depth,
     and meta.json lists exactly those frames."""

@@ -38,6 +38,7 @@ def episode():
     return gen, raw, truth
 
 
+@pytest.mark.slow  # renders a whole demonstration (the episode fixture, ~4 s)
 def test_episode_is_consistent_and_imperfect(episode):
     _, raw, truth = episode
     T = raw.num_frames
@@ -53,6 +54,7 @@ def test_episode_is_consistent_and_imperfect(episode):
     assert np.linalg.norm(raw.T_world_cam[0, :3, 3] - truth.T_marker_cam[0, :3, 3]) > 0.05
 
 
+@pytest.mark.slow  # renders a whole demonstration (the episode fixture, ~4 s)
 def test_converter_recovers_the_ground_truth(episode):
     gen, raw, truth = episode
     conv = convert_episode(".", gen.config.board, raw=raw)
@@ -71,6 +73,7 @@ def test_converter_recovers_the_ground_truth(episode):
     assert seen.mean() > 0.3 and np.median(flow_err) < 0.03
 
 
+@pytest.mark.slow  # renders and writes an episode through the CLI (~3 s)
 def test_cli_writes_the_raw_layout_and_resumes(tmp_path):
     argv = ["--task", "towel", "--episodes", "1", "--out", str(tmp_path), "--width", "160", "--quiet"]
     assert main([*argv, "--scene-mesh", str(tmp_path / "scene.ply")]) == 0
