@@ -51,7 +51,10 @@ test: venv
 	@"$(PY)" -m pytest -q -p no:cacheprovider tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests"; exit 1; fi; exit $$rc
 
-# The tests without the end-to-end and subprocess ones (marked slow): under 2 minutes on 2 cores.
+# The tests without those marked slow (under 2 minutes on 2 cores): it leaves out the end-to-end runs
+# (demo pipeline, benchmark, lerobot-train / lerobot-eval), subprocess tests (CLI processes, converter
+# workers and signals, the trossen_arm_sim simulator, the RealSense recorder), MuJoCo task episodes and
+# renders, conversions with video, and any test over ~3 s. `make test` (CI) runs them all.
 test-fast: venv
 	@"$(PY)" -m pytest -q -p no:cacheprovider -m "not slow" tests; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests"; exit 1; fi; exit $$rc
