@@ -175,6 +175,7 @@ def test_cli_skips_bad_episodes_converts_the_rest_and_exits_nonzero(template, tm
         np.testing.assert_array_equal(np.asarray(hf[feat.ACTION])[rows], ep.action.astype(np.float32))
 
 
+@pytest.mark.slow  # two conversions through the CLI, one with a background worker (~4 s)
 def test_one_worker_prefetch_keeps_errors_per_episode_and_writes_what_no_prefetch_writes(
     template, tmp_path, capsys
 ):
