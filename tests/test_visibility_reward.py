@@ -1,5 +1,7 @@
 """The visibility reward against a brute-force reference and the paper's formulas."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -8,6 +10,8 @@ from lerobot_egoavflow.geometry import (
     PinholeCamera,
     camera_pose9_from_transform,
     camera_pose9_to_transform,
+    gripper_pose10_from_transform,
+    gripper_pose10_to_transform,
     make_transform,
     rot6d_to_matrix,
     rotvec_to_matrix,
@@ -506,3 +510,105 @@ def test_the_reward_poses_the_widowx_ai_unless_a_checkpoint_names_its_arm():
     assert EgoAVFlowConfig().robot == DEFAULT_MANIPULATION_ARM == "widowx_ai"
     assert ViewPlanner(CAMERA, RewardConfig()).robot == "widowx_ai"
     assert PreTrainedConfig.from_pretrained(FIXTURE_DIR).robot == "wx250s"
+
+
+@pytest.fixture(scope="module")
+def seeded_env_arm():  # builds a task env (about 10 s): its one test is marked slow
+    """The sim env's WidowX AI on a seeded state: the observed gripper pose, the env's tool pose and
+    link poses (marker frame), its joint angles and its commanded finger position."""
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+    from lerobot_egoavflow.sim.scene import T_MARKER_WORLD
+
+    env = EgoAVFlowEnv("spray", pixels=False, render_mode=None, image_size=(60, 80))
+    try:
+        obs, _ = env.reset(seed=7)
+        # A second, different pose: the gripper moved 5 cm forward and 3 cm down, closed.
+        T_marker_gripper = gripper_pose10_to_transform(obs["agent_pos"])[0]
+        target = T_marker_gripper.copy()
+        target[:3, 3] += T_marker_gripper[:3, :3] @ np.array([0.05, 0.0, 0.0]) + np.array([0.0, 0.0, 0.03])
+        action = np.concatenate([gripper_pose10_from_transform(target, 1.0), obs["camera_pose"]])
+        for _ in range(3):
+            obs, *_ = env.step(action)
+        sc = env.scene
+        links = {
+            sc.model.body(b).name.removeprefix(env.wx.prefix): T_MARKER_WORLD @ sc.body_pose(b)
+            for b in env.wx.bodies
+        }
+        yield {
+            "gripper_10": np.asarray(obs["agent_pos"], dtype=np.float64),
+            "T_marker_tool": T_MARKER_WORLD @ sc.body_pose(env.wx.tool_body),
+            "links": links,
+            "q": sc.data.qpos[env.wx.qpos_adr].copy(),
+            "fingers": sc.data.qpos[env.wx.finger_qpos_adr[:1]].copy(),
+            "T_marker_base": env.wx.T_marker_base,
+            "T_tool_gripper": env.T_tool_gripper,
+        }
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_the_planner_poses_the_arm_the_env_runs_for_the_same_gripper_pose(seeded_env_arm):
+    """Known answer: from the env's observed gripper-equivalent pose, the planner's IK puts the tool point
+    where the env's WidowX AI has it, and its reward mesh is the arm's planning mesh at the env's joints."""
+    from lerobot_egoavflow.planning.view_planner import ViewPlanner
+    from lerobot_egoavflow.robots import get_robot_config
+
+    s = seeded_env_arm
+    robot = get_robot_config("widowx_ai")
+    np.testing.assert_allclose(s["T_tool_gripper"], robot.T_tool_gripper)  # one offset, the arm's
+    assert robot.gripper_frame_offset_m == 0.04
+    planner = ViewPlanner(CAMERA, RewardConfig(), robot="widowx_ai")
+    vertices_tv3, faces = planner.robot_mesh(s["gripper_10"][None], 0)
+    q = planner._ik_warm_start[0][1]
+    kin = planner._kinematics
+    T_marker_tool = s["T_marker_base"] @ kin.forward(q)[0]
+    # IK tolerance: 1 mm, 0.01 rad; the 10-D observation is float32.
+    np.testing.assert_allclose(T_marker_tool[:3, 3], s["T_marker_tool"][:3, 3], atol=1.5e-3)
+    np.testing.assert_allclose(T_marker_tool[:3, :3], s["T_marker_tool"][:3, :3], atol=0.015)
+    # Every link of the arm the reward poses sits where the env's MuJoCo body is.
+    T_base_links = kin.forward_all(q, s["fingers"])
+    shared = sorted(set(T_base_links) & set(s["links"]))
+    assert len(shared) >= 7, shared
+    for name in shared:
+        np.testing.assert_allclose(
+            (s["T_marker_base"] @ T_base_links[name][0])[:3, 3],
+            s["links"][name][:3, 3],
+            atol=3e-3,
+            err_msg=name,
+        )
+    # The reward's occluder: the planning mesh posed at the env's own joint angles (same fingers).
+    fingers = robot.finger_position(s["gripper_10"][9:10])
+    expected = kin.posed_vertices(s["q"][None], s["T_marker_base"], fingers)
+    assert vertices_tv3.shape == expected.shape and len(faces) > 0
+    np.testing.assert_allclose(vertices_tv3, expected, atol=4e-3)
+    # Posed as the tool pose itself (offset 0, the legacy planning), the arm falls 4 cm short.
+    legacy = ViewPlanner(CAMERA, RewardConfig(), robot="widowx_ai", gripper_frame_offset_m=0.0)
+    legacy.robot_mesh(s["gripper_10"][None], 0)
+    T_legacy = s["T_marker_base"] @ legacy._kinematics.forward(legacy._ik_warm_start[0][1])[0]
+    assert np.linalg.norm(T_legacy[:3, 3] - s["T_marker_tool"][:3, 3]) == pytest.approx(0.04, abs=2e-3)
+
+
+def test_policies_plan_with_the_arms_offset_and_old_checkpoints_with_none():
+    """A new config records the arm's offset in config.json; one saved without the key loads with 0."""
+    import json
+    import tempfile
+
+    from checkpoint_fixture import FIXTURE_DIR
+    from lerobot.configs import PreTrainedConfig
+    from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+
+    assert "gripper_frame_offset_m" not in json.loads((FIXTURE_DIR / "config.json").read_text())
+    assert PreTrainedConfig.from_pretrained(FIXTURE_DIR).gripper_frame_offset_m == 0.0
+    overridden = PreTrainedConfig.from_pretrained(
+        FIXTURE_DIR, cli_overrides=["--gripper_frame_offset_m=0.02"]
+    )
+    assert overridden.gripper_frame_offset_m == 0.02  # the caller's override wins over the legacy value
+    cfg = EgoAVFlowConfig()
+    assert (
+        cfg.gripper_frame_offset_m == 0.04 and EgoAVFlowConfig(robot="wx250s").gripper_frame_offset_m == 0.04
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg.save_pretrained(tmp)
+        assert json.loads((Path(tmp) / "config.json").read_text())["gripper_frame_offset_m"] == 0.04
+        assert PreTrainedConfig.from_pretrained(tmp) == cfg

@@ -38,6 +38,9 @@ class ViewPlanner:
             conservative planning mesh, :mod:`lerobot_egoavflow.robots.planning_mesh`).
         T_marker_robot_base: 4x4 robot base pose; None takes the ``RobotConfig``'s.
         use_robot_mesh: add the arm, posed by IK along the predicted gripper poses, to the occluders.
+        gripper_frame_offset_m: how far the predicted gripper-equivalent pose sits behind the arm's tool
+            point along the tool's x (IK poses the tool at ``T_marker_gripper @ inv(T_tool_gripper)``);
+            None takes the ``RobotConfig``'s (``RobotConfig.T_tool_gripper``), 0 uses the pose as is.
         scene_mesh_path: mesh file of the static scene (marker frame), loaded on first use.
         tsdf_voxel_size: voxel size of the TSDF fused from depth frames when no mesh is known, metres.
     """
@@ -49,6 +52,7 @@ class ViewPlanner:
         robot: str = "widowx_ai",
         T_marker_robot_base: Any | None = None,
         use_robot_mesh: bool = True,
+        gripper_frame_offset_m: float | None = None,
         scene_mesh_path: str | None = None,
         tsdf_voxel_size: float = 0.01,
     ):
@@ -57,6 +61,7 @@ class ViewPlanner:
         self.robot = robot
         self.T_marker_robot_base = T_marker_robot_base
         self.use_robot_mesh = use_robot_mesh
+        self.gripper_frame_offset_m = gripper_frame_offset_m
         self.scene_mesh_path = scene_mesh_path
         self.tsdf_voxel_size = tsdf_voxel_size
         # Replaceable for tests and other setups; None selects the paper's reward (VisibilityReward)
@@ -122,10 +127,12 @@ class ViewPlanner:
 
     # ------------------------------------------------------------------ robot
     def robot_mesh(self, gripper_t10: np.ndarray, index: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The arm posed by IK at each gripper pose (T, 10): vertices ``(T, V, 3)``, marker frame; faces"""
+        """The arm posed by IK at each gripper-equivalent pose (T, 10), its tool point
+        ``gripper_frame_offset_m`` ahead of it: vertices ``(T, V, 3)``, marker frame; faces."""
         if not self.use_robot_mesh:
             return None, None
         from lerobot_egoavflow.robots import RobotKinematics, get_robot_config
+        from lerobot_egoavflow.robots.config import tool_gripper_transform
 
         robot = get_robot_config(self.robot)
         if self._kinematics is None or self._kinematics.config != robot:
@@ -138,7 +145,13 @@ class ViewPlanner:
             if self.T_marker_robot_base is not None
             else robot.T_marker_base
         )
-        T_marker_tool, command = gripper_pose10_to_transform(gripper_t10)
+        offset = (
+            robot.gripper_frame_offset_m
+            if self.gripper_frame_offset_m is None
+            else self.gripper_frame_offset_m
+        )
+        T_marker_gripper, command = gripper_pose10_to_transform(gripper_t10)
+        T_marker_tool = T_marker_gripper @ invert_transform(tool_gripper_transform(offset))
         T_base_tool = invert_transform(T_marker_base) @ T_marker_tool
         while len(self._ik_warm_start) <= index:
             self._ik_warm_start.append(None)

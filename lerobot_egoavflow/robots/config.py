@@ -65,6 +65,11 @@ class RobotConfig:
     mjcf: tuple[str, str] | None = None
     # The vendor driver's model name of the arm (e.g. `trossen_arm.Model.wxai_v0`); empty if none.
     vendor_model: str = ""
+    # How far the gripper-equivalent frame of the dataset (the converted hand frame: between the thumb's
+    # and index finger's knuckles) sits behind the tool point along the tool's x, metres: where the
+    # knuckles are when the fingertips hold an object at the tool point (`T_tool_gripper`). Left out
+    # of the repr: it moves no link, so the geometry caches keyed on the repr stay valid.
+    gripper_frame_offset_m: float = field(default=0.0, repr=False)
     # Where the numbers come from.
     notes: str = field(default="", compare=False)
 
@@ -152,6 +157,11 @@ class RobotConfig:
         return [mjcf, *sorted(p for p in mjcf.parent.iterdir() if p.suffix.lower() == ".stl")]
 
     @property
+    def T_tool_gripper(self) -> np.ndarray:
+        """Gripper-equivalent pose in the tool frame, 4x4 (``T_marker_tool = T_marker_gripper @ inv(it)``)."""
+        return tool_gripper_transform(self.gripper_frame_offset_m)
+
+    @property
     def T_marker_base(self) -> np.ndarray:
         """Default pose of the base in the marker frame, 4x4."""
         R = Rotation.from_euler("xyz", self.base_rpy_in_marker).as_matrix()
@@ -168,6 +178,12 @@ class RobotConfig:
         closed, opened = self.gripper_range
         cmd = np.clip(np.asarray(gripper_command, dtype=np.float64), 0.0, 1.0)
         return opened - cmd * (opened - closed)
+
+
+def tool_gripper_transform(gripper_frame_offset_m: float) -> np.ndarray:
+    """``T_tool_gripper`` of a gripper-equivalent frame ``gripper_frame_offset_m`` behind the tool point
+    along the tool's x (0: the gripper pose is the tool pose), 4x4."""
+    return make_transform(np.eye(3), np.array([-float(gripper_frame_offset_m), 0.0, 0.0]))
 
 
 _PI_EPS = math.pi - 1e-5
@@ -191,6 +207,7 @@ WIDOWX_250S = RobotConfig(
     base_xyz_in_marker=(0.078, -0.20, 0.0),
     base_rpy_in_marker=(math.pi, 0.0, math.pi / 2),
     driver="dynamixel",
+    gripper_frame_offset_m=0.04,
     reach_m=0.65,
     payload_kg=0.25,
     notes="Interbotix WidowX 250 6DOF; joint table from the vendor's public description.",
@@ -246,6 +263,7 @@ WIDOWX_AI = RobotConfig(
     base_rpy_in_marker=(math.pi, 0.0, math.pi / 2),
     driver="trossen_arm",
     vendor_model="wxai_v0",
+    gripper_frame_offset_m=0.04,
     # Reach: summed link offsets of the MJCF from the shoulder to the tool link.
     reach_m=0.77,
     payload_kg=1.5,

@@ -5,8 +5,8 @@ the WidowX AI (Trossen's meshes) unless ``arm="wx250s"`` picks the WidowX 250.
 Observation (the dataset contract of :mod:`lerobot_egoavflow.features`, under LeRobot's env keys):
 
 * ``agent_pos`` (10) -> ``observation.state``: the gripper-equivalent pose ``T_marker_gripper`` (the
-  WidowX tool point moved back by ``GRIPPER_FRAME_OFFSET_M``, see below) as position + 6D rotation,
-  and the commanded gripper state (1 closed, 0 open, like the hand's closure in the converted data).
+  WidowX tool point moved back along the tool's x, ``RobotConfig.T_tool_gripper``) as position + 6D
+  rotation, and the commanded gripper state (1 closed, 0 open, like the hand's closure in the converted data).
 * ``flow`` (N, 4) -> ``observation.flow``: the N query points (object, then goal) in the marker
   frame with the tracking indicator = unobstructed line of sight in the true MuJoCo geometry AND
   inside the current camera's image; an unseen point keeps its last seen position (the converter's
@@ -59,9 +59,9 @@ from lerobot_egoavflow.geometry.pose_vector import (
     gripper_pose10_from_transform,
     gripper_pose10_to_transform,
 )
-from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform, transform_points
+from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
 from lerobot_egoavflow.perception.live_flow import LiveFlow
-from lerobot_egoavflow.robots.config import DEFAULT_MANIPULATION_ARM, Z1_D435, RobotConfig
+from lerobot_egoavflow.robots.config import DEFAULT_MANIPULATION_ARM, Z1_D435, RobotConfig, get_robot_config
 from lerobot_egoavflow.robots.kinematics import IKConfig, RobotKinematics
 from lerobot_egoavflow.sim.camera_render import (
     RayCastCamera,
@@ -105,11 +105,10 @@ def sight_categories(in_view_n: np.ndarray, blocker_n: np.ndarray, geom_group: n
     return np.where(~np.asarray(in_view_n, dtype=bool), 1, blocked_by).astype(np.int64)
 
 
-# The gripper-equivalent frame of the dataset (the hand frame of the converted human data: origin
-# between the thumb's and index finger's knuckles) sits this far behind the WidowX tool point along
-# the tool's x: where the knuckles are when the fingertips hold an object at the tool point.
-GRIPPER_FRAME_OFFSET_M = 0.04
-T_TOOL_GRIPPER = make_transform(np.eye(3), np.array([-GRIPPER_FRAME_OFFSET_M, 0.0, 0.0]))
+# The gripper-equivalent frame of the dataset behind the default arm's tool point (a property of the
+# arm's tool, ``RobotConfig.T_tool_gripper``; the env uses its own arm's, ``EgoAVFlowEnv.T_tool_gripper``).
+GRIPPER_FRAME_OFFSET_M = get_robot_config(DEFAULT_MANIPULATION_ARM).gripper_frame_offset_m
+T_TOOL_GRIPPER = get_robot_config(DEFAULT_MANIPULATION_ARM).T_tool_gripper
 
 
 @dataclass(frozen=True)
@@ -209,6 +208,8 @@ class EgoAVFlowEnv(gym.Env):
             arm=arm,
         )
         self.wx_config: RobotConfig = self.scene.arm_config
+        # The action's and observation's gripper-equivalent pose in the WidowX tool frame.
+        self.T_tool_gripper = self.wx_config.T_tool_gripper
         self.arm = self.wx_config.name
         self._obj = self.task_spec.object.model.name
         self.wx: ArmHandle = self.scene.wx
@@ -329,7 +330,7 @@ class EgoAVFlowEnv(gym.Env):
             )
         sc, p = self.scene, self.params
         T_marker_gripper, g_cmd = gripper_pose10_to_transform(a[:10])
-        T_marker_tool = T_marker_gripper @ invert_transform(T_TOOL_GRIPPER)
+        T_marker_tool = T_marker_gripper @ invert_transform(self.T_tool_gripper)
         T_marker_cam = camera_pose9_to_transform(a[10:19])
         wx_q, wx_flag, wx_err = self._solve(self.wx, self.wx_ik, T_marker_tool, self._wx_target)
         z1_q, z1_flag, z1_err = self._solve(self.z1, self.z1_ik, T_marker_cam, self._z1_target)
@@ -404,7 +405,7 @@ class EgoAVFlowEnv(gym.Env):
         if pose.shape != (10,) or not np.all(np.isfinite(pose)):
             raise ValueError(f"EgoAVFlowEnv: wx_start_pose must be 10 finite numbers, got {np.shape(pose)}")
         T_marker_gripper, _ = gripper_pose10_to_transform(pose)
-        T_marker_tool = T_marker_gripper @ invert_transform(T_TOOL_GRIPPER)
+        T_marker_tool = T_marker_gripper @ invert_transform(self.T_tool_gripper)
         T_base_tool = invert_transform(self.wx.T_marker_base) @ T_marker_tool
         q, _, _ = self.wx_ik.solve(T_base_tool, self.wx_config.home)
         return np.clip(q, self.wx_config.lower, self.wx_config.upper)
@@ -500,7 +501,7 @@ class EgoAVFlowEnv(gym.Env):
         obs = {
             "agent_pos": _box(
                 gripper_pose10_from_transform(
-                    T_MARKER_WORLD @ T_world_tool @ T_TOOL_GRIPPER, self._gripper_closed
+                    T_MARKER_WORLD @ T_world_tool @ self.T_tool_gripper, self._gripper_closed
                 ),
                 2.0,
             ),

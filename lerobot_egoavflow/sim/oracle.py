@@ -25,7 +25,7 @@ from lerobot_egoavflow.geometry.pose_vector import (
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform
 from lerobot_egoavflow.robots.config import Z1_D435
 from lerobot_egoavflow.sim.camera_render import geomgroup_mask, segment_visible
-from lerobot_egoavflow.sim.egoavflow_env import T_TOOL_GRIPPER, ArmIK, EgoAVFlowEnv
+from lerobot_egoavflow.sim.egoavflow_env import ArmIK, EgoAVFlowEnv
 from lerobot_egoavflow.sim.scene import GROUP_Z1, T_MARKER_WORLD, T_WORLD_MARKER
 from lerobot_egoavflow.sim.tasks import FixtureSlot, Task, tool_pose_for_grasp, yaw_matrix, yaw_of
 from lerobot_egoavflow.sim.viewpoints import z1_touches_anything
@@ -207,7 +207,7 @@ class ScriptedOracle:
         T_cam = self.library.T_world_cam[v]
         return np.concatenate(
             [
-                gripper_pose10_from_transform(T_MARKER_WORLD @ T_tool @ T_TOOL_GRIPPER, closed),
+                gripper_pose10_from_transform(T_MARKER_WORLD @ T_tool @ self.env.T_tool_gripper, closed),
                 camera_pose9_from_transform(T_MARKER_WORLD @ T_cam),
             ]
         ).astype(np.float32)
@@ -223,7 +223,7 @@ class ScriptedOracle:
         states = []
         for t in range(len(self._steps)):
             T_tool, closed = self._tool_target(t)
-            q_ik, _, _ = self._ik.solve(T_base_world @ _as_commanded_tool(T_tool), q)
+            q_ik, _, _ = self._ik.solve(T_base_world @ _as_commanded_tool(T_tool, env.T_tool_gripper), q)
             q = q + np.clip(q_ik - q, -env.wx.config.max_joint_step(), env.wx.config.max_joint_step())
             T_tool_reached = env.wx.T_world_base @ self._ik.local.forward(q)[0]
             if closed >= 0.5 and T_tool_obj is None:
@@ -358,12 +358,12 @@ def _as_commanded_camera(T_world_cam: np.ndarray) -> np.ndarray:
     return T_WORLD_MARKER @ camera_pose9_to_transform(v9)
 
 
-def _as_commanded_tool(T_world_tool: np.ndarray) -> np.ndarray:
+def _as_commanded_tool(T_world_tool: np.ndarray, T_tool_gripper: np.ndarray) -> np.ndarray:
     """The tool pose as the env receives it (float32 10-D action of the gripper frame), decoded."""
-    p10 = gripper_pose10_from_transform(T_MARKER_WORLD @ T_world_tool @ T_TOOL_GRIPPER, 0.0).astype(
+    p10 = gripper_pose10_from_transform(T_MARKER_WORLD @ T_world_tool @ T_tool_gripper, 0.0).astype(
         np.float32
     )
-    return T_WORLD_MARKER @ gripper_pose10_to_transform(p10)[0] @ invert_transform(T_TOOL_GRIPPER)
+    return T_WORLD_MARKER @ gripper_pose10_to_transform(p10)[0] @ invert_transform(T_tool_gripper)
 
 
 @dataclass

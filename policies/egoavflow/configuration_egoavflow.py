@@ -10,8 +10,10 @@ Importing this module also makes LeRobot's training dataset skip the video the p
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -22,6 +24,7 @@ from lerobot_egoavflow.features import ACTION, ACTION_DIM, CAMERA_POSE, DEPTH, F
 from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.pose_vector import CAMERA_POSE_DIM, GRIPPER_POSE_DIM
 from lerobot_egoavflow.planning.reward_config import RewardConfig
+from lerobot_egoavflow.robots.config import get_robot_config
 
 logger = logging.getLogger(__name__)
 
@@ -120,6 +123,11 @@ class EgoAVFlowConfig(PreTrainedConfig):
     robot: str = "widowx_ai"  # manipulation arm whose planning mesh occludes query points (RobotConfig name)
     T_marker_robot_base: list[list[float]] | None = None  # 4x4 robot base pose; None: the RobotConfig's
     use_robot_mesh: bool = True  # add the arm, posed by IK along the predicted actions, to the occluders
+    # How far the predicted gripper-equivalent pose sits behind the arm's tool point (along the tool's x,
+    # metres) when IK poses the arm: None takes the arm's (RobotConfig.T_tool_gripper) and is replaced by
+    # it, so config.json records the value planned with; 0 uses the pose as the tool pose, as checkpoints
+    # saved before this field did (LEGACY_DEFAULTS).
+    gripper_frame_offset_m: float | None = None
     scene_mesh_path: str | None = None  # mesh of the static scene (marker frame); None: TSDF or none
     tsdf_voxel_size: float = 0.01  # voxel size of the TSDF fused from depth observations, metres
 
@@ -149,6 +157,8 @@ class EgoAVFlowConfig(PreTrainedConfig):
         if self.drop_n_last_frames is None:
             self.drop_n_last_frames = self.horizon - self.n_action_steps
         self._move_flat_reward_keys()
+        if self.gripper_frame_offset_m is None:
+            self.gripper_frame_offset_m = get_robot_config(self.robot).gripper_frame_offset_m
         self._check_values()
 
     def _move_flat_reward_keys(self) -> None:
@@ -348,3 +358,52 @@ def _video_free_training_dataset(cfg, dataset):
 
 
 lerobot_compat.add_training_dataset_hook(_video_free_training_dataset)
+
+
+# The values checkpoints saved before a field existed were made with. A saved egoavflow config.json
+# without one of these keys loads with its value here, while a config built in code or on the command
+# line keeps the field's default: the one place that sees the file is LeRobot's
+# `PreTrainedConfig.from_pretrained` (draccus fills absent keys from the dataclass defaults, and
+# `__post_init__` cannot tell an absent key from a fresh config), so it is wrapped to pass each missing
+# key as the first command-line override (a caller's own override of the key comes later and wins).
+LEGACY_DEFAULTS: dict[str, Any] = {"gripper_frame_offset_m": 0.0}
+
+
+def _saved_config(pretrained_name_or_path: Any, kwargs: dict[str, Any]) -> dict[str, Any] | None:
+    """The config.json ``from_pretrained`` will read (a local directory or the Hub's cached file), or None
+    where it cannot be read here (``from_pretrained`` then reports why)."""
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.constants import CONFIG_NAME
+
+    path = Path(str(pretrained_name_or_path))
+    try:
+        if path.is_dir():
+            config_file = path / CONFIG_NAME
+        else:
+            names = ("force_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
+            config_file = hf_hub_download(
+                repo_id=str(pretrained_name_or_path),
+                filename=CONFIG_NAME,
+                **{k: kwargs[k] for k in names if k in kwargs},
+            )
+        saved = json.loads(Path(config_file).read_text())
+    except Exception:  # from_pretrained raises the error of record for the same file
+        return None
+    return saved if isinstance(saved, dict) else None
+
+
+def _with_legacy_defaults(from_pretrained: Any) -> classmethod:
+    def load(cls: type, pretrained_name_or_path: Any, **kwargs: Any) -> Any:
+        saved = _saved_config(pretrained_name_or_path, kwargs)
+        if saved is not None and saved.get("type") == EgoAVFlowConfig.get_choice_name(EgoAVFlowConfig):
+            legacy = [f"--{key}={value}" for key, value in LEGACY_DEFAULTS.items() if key not in saved]
+            kwargs["cli_overrides"] = [*legacy, *kwargs.get("cli_overrides", [])]
+        return from_pretrained(cls, pretrained_name_or_path, **kwargs)
+
+    load.__doc__ = from_pretrained.__doc__
+    load._egoavflow_legacy_defaults = True  # type: ignore[attr-defined]
+    return classmethod(load)
+
+
+if not getattr(PreTrainedConfig.from_pretrained, "_egoavflow_legacy_defaults", False):
+    PreTrainedConfig.from_pretrained = _with_legacy_defaults(PreTrainedConfig.from_pretrained.__func__)

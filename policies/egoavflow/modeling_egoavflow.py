@@ -359,6 +359,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
             "robot": cfg.robot,
             "T_marker_robot_base": cfg.T_marker_robot_base,
             "use_robot_mesh": cfg.use_robot_mesh,
+            "gripper_frame_offset_m": cfg.gripper_frame_offset_m,
             "scene_mesh_path": cfg.scene_mesh_path,
             "tsdf_voxel_size": cfg.tsdf_voxel_size,
         }
