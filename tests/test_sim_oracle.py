@@ -61,15 +61,7 @@ def env(request):
 
 
 @pytest.mark.slow
-def test_oracle_with_its_planned_camera_succeeds(env, request):
-    if env.task == "towel":
-        # The grasp is inside the WidowX AI's reach now (test above), and both seeds grasp and place the
-        # towel; but lifted out of the 4 cm shelf, 2 of its 4 points fall behind the board at two steps
-        # (steps 12-13 and 20: visible share 0.5 < 0.7) from every view the oracle's library offers
-        # there. Strict: passes only once the shelf or the library leaves a view of those steps.
-        request.node.add_marker(
-            pytest.mark.xfail(strict=True, reason="towel: the shelf board hides half the lifted towel")
-        )
+def test_oracle_with_its_planned_camera_succeeds(env):
     oracle = ScriptedOracle(env, "oracle")
     results = [run_episode(env, oracle, s) for s in SEEDS]
     assert all(r.success for r in results), [(r.seed, r.failure, r.min_visible_fraction) for r in results]

@@ -46,7 +46,7 @@ class PlanConfig:
     lift_step: float = 0.03  # metres per control step when lifting out of / lowering into fixtures
     fine_step: float = 0.03  # metres per control step inside fixtures
     back_off: float = 0.2  # distance out of a shelf / away from a placed object, metres
-    shelf_lift: float = 0.015  # lift inside a shelf, metres
+    shelf_lift: float = 0.015  # lift inside a shelf, metres (unless the shelf's slot sets its own)
     release_drop: float = 0.008  # height above the goal floor the object is released at
     close_steps: int = 1  # steps the gripper stays still while closing / opening
 
@@ -66,11 +66,12 @@ def plan_waypoints(task: Task, T_world_obj: np.ndarray, cfg: PlanConfig = PlanCo
     carry_z = max(s.clear_height, g.clear_height, 0.2)
     wps: list[Waypoint] = []
     if s.kind == "shelf":
+        lift = cfg.shelf_lift if s.lift is None else s.lift
         outside = grasp - cfg.back_off * _axis(s)
         wps += [Waypoint(outside, ys, 0.0, cfg.carry_step), Waypoint(grasp, ys, 0.0, cfg.fine_step)]
         wps += [Waypoint(grasp, ys, 1.0, cfg.fine_step, hold=cfg.close_steps)]
-        lifted = grasp + cfg.shelf_lift * up
-        out = outside + cfg.shelf_lift * up
+        lifted = grasp + lift * up
+        out = outside + lift * up
         wps += [Waypoint(lifted, ys, 1.0, cfg.fine_step), Waypoint(out, ys, 1.0, cfg.fine_step, hold=1)]
         wps += [Waypoint(np.array([out[0], out[1], carry_z]), ys, 1.0, cfg.lift_step)]
     else:

@@ -96,6 +96,7 @@ class FixtureSlot:
     clear_height: float  # tool height at which the held object clears the fixture (shelf: lifted inside)
     inside_half_xy: tuple[float, float]  # half extents of the slot region counted as "in the fixture"
     inside_max_z: float  # highest object base height counted as inside (on the floor, not on top)
+    lift: float | None = None  # how far the oracle lifts the object inside a shelf, m; None: its default
 
     @property
     def yaw(self) -> float:
@@ -130,9 +131,12 @@ def _place(geoms: list[Geom], xy: np.ndarray, yaw: float) -> tuple[Geom, ...]:
     return tuple(out)
 
 
-def shelf(site: str, obj: TaskObject, name: str, clearance: float = 0.06) -> tuple[Fixture, FixtureSlot]:
+def shelf(
+    site: str, obj: TaskObject, name: str, clearance: float = 0.06, lift: float | None = None
+) -> tuple[Fixture, FixtureSlot]:
     """A low shelf: a board ``clearance`` above the object's top on two side panels, open along its
-    axis. The lower the board, the closer to level a view must be to see the object under it."""
+    axis. The lower the board, the closer to level a view must be to see the object under it; ``lift``
+    is how far the object is lifted to slide it in or out (None: the oracle's default)."""
     xy, yaw = _site_pose(site)
     top = obj.height + clearance  # underside of the board
     hx, hy, t = 0.11, 0.12, 0.012
@@ -144,7 +148,7 @@ def shelf(site: str, obj: TaskObject, name: str, clearance: float = 0.06) -> tup
     slot_x = -0.03  # near the WidowX's opening, so that the wrist stays outside
     R = yaw_matrix(yaw)
     T_slot = make_transform(R, np.array([*xy, 0.0]) + R @ np.array([slot_x, 0.0, 0.0]))
-    slot = FixtureSlot("shelf", T_slot, obj.grasp_height + 0.015, (0.08, 0.09), 0.01)
+    slot = FixtureSlot("shelf", T_slot, obj.grasp_height + 0.015, (0.08, 0.09), 0.01, lift)
     return Fixture(name, _place(geoms, xy, yaw)), slot
 
 
@@ -292,7 +296,7 @@ _TASKS = {
     "towel": (
         "put the towel from the shelf into the drawer",
         _towel,
-        ("shelf", "far_right", {"clearance": 0.04}),
+        ("shelf", "far_right", {"clearance": 0.04, "lift": 0.005}),
         ("drawer", "left"),
     ),
 }
@@ -308,7 +312,11 @@ def _build_fixture(spec: tuple, obj: TaskObject, role: str) -> tuple[Fixture, Fi
 # behind the WidowX sees into a shelf past the arm only from the side away from it: the doll's goal
 # shelf is on the left, so its camera arm stands to the right (measured: oracle success on 3 seeds
 # 1/3 at the default, 3/3 here; the other tasks succeed from the default).
-_Z1_BASE_XYZ = {"doll": (0.30, -0.75, -0.20)}
+# The towel's start shelf is at the far right: with the camera arm at the default, the views that see
+# under its board at the grasp put the Z1 against the WidowX AI stretched into the shelf, so the Z1
+# stands to the left (with the towel lifted 5 mm, not 15, to slide it out: the lifted towel stays
+# under a view the Z1 can follow; oracle success on seeds 1000-1001, 0/2 before).
+_Z1_BASE_XYZ = {"doll": (0.30, -0.75, -0.20), "towel": (-0.12, -0.75, -0.20)}
 
 
 @dataclass(frozen=True)
