@@ -25,7 +25,7 @@ from lerobot_egoavflow.geometry.pose_vector import (
 from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform
 from lerobot_egoavflow.robots.config import Z1_D435
 from lerobot_egoavflow.sim.camera_render import geomgroup_mask, segment_visible
-from lerobot_egoavflow.sim.egoavflow_env import T_TOOL_GRIPPER, ArmIK, EgoAVFlowEnv
+from lerobot_egoavflow.sim.egoavflow_env import ArmIK, EgoAVFlowEnv
 from lerobot_egoavflow.sim.scene import GROUP_Z1, T_MARKER_WORLD, T_WORLD_MARKER
 from lerobot_egoavflow.sim.tasks import FixtureSlot, Task, tool_pose_for_grasp, yaw_matrix, yaw_of
 from lerobot_egoavflow.sim.viewpoints import z1_touches_anything
@@ -46,7 +46,7 @@ class PlanConfig:
     lift_step: float = 0.03  # metres per control step when lifting out of / lowering into fixtures
     fine_step: float = 0.03  # metres per control step inside fixtures
     back_off: float = 0.2  # distance out of a shelf / away from a placed object, metres
-    shelf_lift: float = 0.015  # lift inside a shelf, metres
+    shelf_lift: float = 0.015  # lift inside a shelf, metres (unless the shelf's slot sets its own)
     release_drop: float = 0.008  # height above the goal floor the object is released at
     close_steps: int = 1  # steps the gripper stays still while closing / opening
 
@@ -66,11 +66,12 @@ def plan_waypoints(task: Task, T_world_obj: np.ndarray, cfg: PlanConfig = PlanCo
     carry_z = max(s.clear_height, g.clear_height, 0.2)
     wps: list[Waypoint] = []
     if s.kind == "shelf":
+        lift = cfg.shelf_lift if s.lift is None else s.lift
         outside = grasp - cfg.back_off * _axis(s)
         wps += [Waypoint(outside, ys, 0.0, cfg.carry_step), Waypoint(grasp, ys, 0.0, cfg.fine_step)]
         wps += [Waypoint(grasp, ys, 1.0, cfg.fine_step, hold=cfg.close_steps)]
-        lifted = grasp + cfg.shelf_lift * up
-        out = outside + cfg.shelf_lift * up
+        lifted = grasp + lift * up
+        out = outside + lift * up
         wps += [Waypoint(lifted, ys, 1.0, cfg.fine_step), Waypoint(out, ys, 1.0, cfg.fine_step, hold=1)]
         wps += [Waypoint(np.array([out[0], out[1], carry_z]), ys, 1.0, cfg.lift_step)]
     else:
@@ -207,7 +208,7 @@ class ScriptedOracle:
         T_cam = self.library.T_world_cam[v]
         return np.concatenate(
             [
-                gripper_pose10_from_transform(T_MARKER_WORLD @ T_tool @ T_TOOL_GRIPPER, closed),
+                gripper_pose10_from_transform(T_MARKER_WORLD @ T_tool @ self.env.T_tool_gripper, closed),
                 camera_pose9_from_transform(T_MARKER_WORLD @ T_cam),
             ]
         ).astype(np.float32)
@@ -223,7 +224,7 @@ class ScriptedOracle:
         states = []
         for t in range(len(self._steps)):
             T_tool, closed = self._tool_target(t)
-            q_ik, _, _ = self._ik.solve(T_base_world @ _as_commanded_tool(T_tool), q)
+            q_ik, _, _ = self._ik.solve(T_base_world @ _as_commanded_tool(T_tool, env.T_tool_gripper), q)
             q = q + np.clip(q_ik - q, -env.wx.config.max_joint_step(), env.wx.config.max_joint_step())
             T_tool_reached = env.wx.T_world_base @ self._ik.local.forward(q)[0]
             if closed >= 0.5 and T_tool_obj is None:
@@ -358,12 +359,12 @@ def _as_commanded_camera(T_world_cam: np.ndarray) -> np.ndarray:
     return T_WORLD_MARKER @ camera_pose9_to_transform(v9)
 
 
-def _as_commanded_tool(T_world_tool: np.ndarray) -> np.ndarray:
+def _as_commanded_tool(T_world_tool: np.ndarray, T_tool_gripper: np.ndarray) -> np.ndarray:
     """The tool pose as the env receives it (float32 10-D action of the gripper frame), decoded."""
-    p10 = gripper_pose10_from_transform(T_MARKER_WORLD @ T_world_tool @ T_TOOL_GRIPPER, 0.0).astype(
+    p10 = gripper_pose10_from_transform(T_MARKER_WORLD @ T_world_tool @ T_tool_gripper, 0.0).astype(
         np.float32
     )
-    return T_WORLD_MARKER @ gripper_pose10_to_transform(p10)[0] @ invert_transform(T_TOOL_GRIPPER)
+    return T_WORLD_MARKER @ gripper_pose10_to_transform(p10)[0] @ invert_transform(T_tool_gripper)
 
 
 @dataclass
