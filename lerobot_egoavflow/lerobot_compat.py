@@ -22,6 +22,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import lerobot.configs as lerobot_configs
 import lerobot.datasets.aggregate as lerobot_aggregate
 import lerobot.datasets.dataset_writer as lerobot_dataset_writer
 import lerobot.datasets.factory as lerobot_factory
@@ -229,6 +230,76 @@ def typed_parquet_in_aggregation(features: dict[str, dict[str, Any]]) -> Iterato
         lerobot_aggregate.to_parquet_one_row_group_per_episode = original
 
 
+# ------------------------------------------------------------- defaults for keys absent from a config
+#
+# LeRobot 0.6.1: ``PreTrainedConfig.from_pretrained`` reads config.json and parses it with draccus,
+# which fills an absent key from the dataclass default, with ``policy_kwargs["cli_overrides"]`` as the
+# command line; a field added later thus loads an old checkpoint with the new default. Wrapping the
+# classmethod to put a default for each absent key first on that command line (a caller's own override
+# comes later and wins) is the only way to tell an absent key from a fresh config. Public API that would
+# replace it: a config version or an upgrade hook of ``PreTrainedConfig``.
+
+_absent_key_defaults: dict[str, dict[str, Any]] = {}  # by policy type: key -> value for old files
+
+
+def _check_config_from_pretrained() -> None:
+    func = getattr(getattr(lerobot_configs.PreTrainedConfig, "from_pretrained", None), "__func__", None)
+    if func is None or "cli_overrides" not in func.__code__.co_consts:
+        _fail(
+            "PreTrainedConfig.from_pretrained reading policy_kwargs['cli_overrides']",
+            "defaults for keys absent from a saved config",
+        )
+
+
+def _saved_config(pretrained_name_or_path: Any, kwargs: dict[str, Any]) -> dict[str, Any] | None:
+    """The config.json ``from_pretrained`` will read (a local directory or the Hub's cached file), or None
+    where it cannot be read here (``from_pretrained`` then reports why)."""
+    import json
+
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.constants import CONFIG_NAME
+
+    path = Path(str(pretrained_name_or_path))
+    try:
+        if path.is_dir():
+            config_file = path / CONFIG_NAME
+        else:
+            names = ("force_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
+            config_file = hf_hub_download(
+                repo_id=str(pretrained_name_or_path),
+                filename=CONFIG_NAME,
+                **{k: kwargs[k] for k in names if k in kwargs},
+            )
+        saved = json.loads(Path(config_file).read_text())
+    except Exception:  # from_pretrained raises the error of record for the same file
+        return None
+    return saved if isinstance(saved, dict) else None
+
+
+def set_absent_key_defaults(policy_type: str, defaults: dict[str, Any]) -> None:
+    """Load a saved ``policy_type`` config.json lacking one of ``defaults``' keys with that value.
+
+    LeRobot's classmethod is wrapped once, on the first call; a config built in code or on the command
+    line keeps its dataclass defaults.
+    """
+    _absent_key_defaults[policy_type] = dict(defaults)
+    if getattr(lerobot_configs.PreTrainedConfig.from_pretrained, "_egoavflow_wrapped", False):
+        return
+    original = lerobot_configs.PreTrainedConfig.from_pretrained.__func__
+
+    def from_pretrained(cls: type, pretrained_name_or_path: Any, **kwargs: Any) -> Any:
+        saved = _saved_config(pretrained_name_or_path, kwargs)
+        if saved is not None and saved.get("type") in _absent_key_defaults:
+            absent = _absent_key_defaults[saved["type"]].items()
+            first = [f"--{key}={value}" for key, value in absent if key not in saved]
+            kwargs["cli_overrides"] = [*first, *kwargs.get("cli_overrides", [])]
+        return original(cls, pretrained_name_or_path, **kwargs)
+
+    functools.update_wrapper(from_pretrained, original)
+    from_pretrained._egoavflow_wrapped = True  # type: ignore[attr-defined]
+    lerobot_configs.PreTrainedConfig.from_pretrained = classmethod(from_pretrained)
+
+
 # ------------------------------------------------------------------------- lerobot-train's output
 #
 # Public: LeRobot's constants (``lerobot.utils.constants``) and ``load_training_step``.
@@ -259,6 +330,7 @@ CHECKS: tuple[Callable[[], None], ...] = (
     _check_streaming_encoder,
     _check_embed_images,
     _check_aggregate_parquet_writer,
+    _check_config_from_pretrained,
 )
 for _check in CHECKS:
     _check()

@@ -21,6 +21,7 @@ import pandas as pd
 import pyarrow
 import pyarrow.parquet as pq
 import pytest
+from lerobot.configs import PreTrainedConfig
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -41,7 +42,7 @@ OWNERS = ("self", "cls")  # a private name on these is the class's own
 
 
 def test_every_check_passes_on_the_installed_lerobot():
-    assert len(lerobot_compat.CHECKS) == 4
+    assert len(lerobot_compat.CHECKS) == 5
     for check in lerobot_compat.CHECKS:
         check()
 
@@ -74,6 +75,10 @@ def test_every_check_passes_on_the_installed_lerobot():
         (
             lerobot_compat._check_aggregate_parquet_writer,
             lambda mp: mp.setattr(lerobot_aggregate, "append_or_create_parquet_file", lambda *a: None),
+        ),
+        (
+            lerobot_compat._check_config_from_pretrained,
+            lambda mp: mp.setattr(PreTrainedConfig, "from_pretrained", classmethod(lambda cls, path: None)),
         ),
     ],
 )
@@ -231,6 +236,41 @@ def test_aggregation_writes_two_dimensional_features_typed(tmp_path):
 
 
 # ------------------------------------------------------------------------- lerobot-train's output
+
+
+def test_absent_config_keys_load_with_their_registered_value(tmp_path):
+    """A saved config.json lacking a registered key loads with the registered value, one that has it
+    (or a caller's override) keeps its own, and another policy type is left alone."""
+    import json
+
+    from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+
+    EgoAVFlowConfig(gripper_frame_offset_m=0.03).save_pretrained(tmp_path / "new")
+    saved = json.loads((tmp_path / "new" / "config.json").read_text())
+    assert PreTrainedConfig.from_pretrained(tmp_path / "new").gripper_frame_offset_m == 0.03
+    del saved["gripper_frame_offset_m"]
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "config.json").write_text(json.dumps(saved))
+    assert PreTrainedConfig.from_pretrained(tmp_path / "old").gripper_frame_offset_m == 0.0
+    overridden = PreTrainedConfig.from_pretrained(
+        tmp_path / "old", cli_overrides=["--gripper_frame_offset_m=0.02"]
+    )
+    assert overridden.gripper_frame_offset_m == 0.02
+    lerobot_compat.set_absent_key_defaults("diffusion", {"n_obs_steps": 5})
+    try:
+        from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+        DiffusionConfig().save_pretrained(tmp_path / "diffusion")
+        assert (
+            PreTrainedConfig.from_pretrained(tmp_path / "diffusion").n_obs_steps
+            == DiffusionConfig().n_obs_steps
+        )
+        d = json.loads((tmp_path / "diffusion" / "config.json").read_text())
+        del d["n_obs_steps"]
+        (tmp_path / "diffusion" / "config.json").write_text(json.dumps(d))
+        assert PreTrainedConfig.from_pretrained(tmp_path / "diffusion").n_obs_steps == 5
+    finally:
+        del lerobot_compat._absent_key_defaults["diffusion"]
 
 
 def test_checkpoint_layout_matches_lerobot_train(tmp_path):

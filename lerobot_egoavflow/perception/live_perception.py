@@ -16,14 +16,13 @@ import numpy as np
 from lerobot_egoavflow.features import CAMERA_POSE, FLOW, STATE
 from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.pose_vector import camera_pose9_from_transform, gripper_pose10_from_transform
-from lerobot_egoavflow.geometry.se3 import make_transform
+from lerobot_egoavflow.robots.config import get_robot_config, tool_gripper_transform
 from lerobot_egoavflow.robots.kinematics import RobotKinematics
 
 from .live_flow import LiveFlow, LiveFlowConfig
 
-# The simulation's WidowX uses the same offset (sim/egoavflow_env.py, GRIPPER_FRAME_OFFSET_M); the sim
-# sits above this layer, so the value is repeated here and checked equal in tests/test_perception.py.
-GRIPPER_FRAME_OFFSET_M = 0.04
+# The rig's WidowX AI's gripper-equivalent frame (robots/config.py), the one the simulation uses too.
+GRIPPER_FRAME_OFFSET_M = get_robot_config("widowx_ai").gripper_frame_offset_m
 
 
 @dataclass(frozen=True)
@@ -41,8 +40,9 @@ def gripper_pose_in_marker(
 ) -> np.ndarray:
     """The WidowX's ``observation.state`` (10,): its gripper-equivalent pose from FK, marker frame."""
     T_base_tool = kinematics.forward(np.asarray(q, dtype=np.float64))[0]
-    T_tool_gripper = make_transform(np.eye(3), np.array([-offset_m, 0.0, 0.0]))
-    return gripper_pose10_from_transform(T_marker_base @ T_base_tool @ T_tool_gripper, gripper_closed)
+    return gripper_pose10_from_transform(
+        T_marker_base @ T_base_tool @ tool_gripper_transform(offset_m), gripper_closed
+    )
 
 
 def camera_pose_in_marker(

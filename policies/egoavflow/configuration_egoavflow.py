@@ -10,10 +10,8 @@ Importing this module also makes LeRobot's training dataset skip the video the p
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -360,50 +358,8 @@ def _video_free_training_dataset(cfg, dataset):
 lerobot_compat.add_training_dataset_hook(_video_free_training_dataset)
 
 
-# The values checkpoints saved before a field existed were made with. A saved egoavflow config.json
+# The values checkpoints saved before a field existed were made with: a saved egoavflow config.json
 # without one of these keys loads with its value here, while a config built in code or on the command
-# line keeps the field's default: the one place that sees the file is LeRobot's
-# `PreTrainedConfig.from_pretrained` (draccus fills absent keys from the dataclass defaults, and
-# `__post_init__` cannot tell an absent key from a fresh config), so it is wrapped to pass each missing
-# key as the first command-line override (a caller's own override of the key comes later and wins).
+# line keeps the field's default (lerobot_compat.set_absent_key_defaults).
 LEGACY_DEFAULTS: dict[str, Any] = {"gripper_frame_offset_m": 0.0}
-
-
-def _saved_config(pretrained_name_or_path: Any, kwargs: dict[str, Any]) -> dict[str, Any] | None:
-    """The config.json ``from_pretrained`` will read (a local directory or the Hub's cached file), or None
-    where it cannot be read here (``from_pretrained`` then reports why)."""
-    from huggingface_hub import hf_hub_download
-    from huggingface_hub.constants import CONFIG_NAME
-
-    path = Path(str(pretrained_name_or_path))
-    try:
-        if path.is_dir():
-            config_file = path / CONFIG_NAME
-        else:
-            names = ("force_download", "proxies", "token", "cache_dir", "local_files_only", "revision")
-            config_file = hf_hub_download(
-                repo_id=str(pretrained_name_or_path),
-                filename=CONFIG_NAME,
-                **{k: kwargs[k] for k in names if k in kwargs},
-            )
-        saved = json.loads(Path(config_file).read_text())
-    except Exception:  # from_pretrained raises the error of record for the same file
-        return None
-    return saved if isinstance(saved, dict) else None
-
-
-def _with_legacy_defaults(from_pretrained: Any) -> classmethod:
-    def load(cls: type, pretrained_name_or_path: Any, **kwargs: Any) -> Any:
-        saved = _saved_config(pretrained_name_or_path, kwargs)
-        if saved is not None and saved.get("type") == EgoAVFlowConfig.get_choice_name(EgoAVFlowConfig):
-            legacy = [f"--{key}={value}" for key, value in LEGACY_DEFAULTS.items() if key not in saved]
-            kwargs["cli_overrides"] = [*legacy, *kwargs.get("cli_overrides", [])]
-        return from_pretrained(cls, pretrained_name_or_path, **kwargs)
-
-    load.__doc__ = from_pretrained.__doc__
-    load._egoavflow_legacy_defaults = True  # type: ignore[attr-defined]
-    return classmethod(load)
-
-
-if not getattr(PreTrainedConfig.from_pretrained, "_egoavflow_legacy_defaults", False):
-    PreTrainedConfig.from_pretrained = _with_legacy_defaults(PreTrainedConfig.from_pretrained.__func__)
+lerobot_compat.set_absent_key_defaults(EgoAVFlowConfig.get_choice_name(EgoAVFlowConfig), LEGACY_DEFAULTS)

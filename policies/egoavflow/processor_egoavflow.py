@@ -53,7 +53,7 @@ from lerobot.processor import (
 from lerobot_egoavflow.features import ACTION, ACTION_DIM, CAMERA_POSE, DEPTH, FLOW, FLOW_INDICATOR, STATE
 from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.pose_vector import camera_pose9_to_transform, gripper_pose10_to_transform
-from lerobot_egoavflow.geometry.se3 import invert_transform, make_transform
+from lerobot_egoavflow.geometry.se3 import invert_transform
 from lerobot_egoavflow.robots.kinematics import IKConfig
 
 from .configuration_egoavflow import EgoAVFlowConfig
@@ -559,10 +559,8 @@ class EgoAVFlowJointTargetsStep(ProcessorStep):
 
     def joint_targets(self, session: RigSession, action19: np.ndarray, tick: RigTick) -> np.ndarray:
         """``(13,)`` targets in :data:`RIG_JOINT_FEATURES` order for one 19-D action (metres, marker)."""
-        from lerobot_egoavflow.perception.live_perception import GRIPPER_FRAME_OFFSET_M
-
         T_marker_gripper, command = gripper_pose10_to_transform(action19[:10])
-        T_tool_gripper = make_transform(np.eye(3), np.array([-GRIPPER_FRAME_OFFSET_M, 0.0, 0.0]))
+        T_tool_gripper = session.widowx.config.T_tool_gripper
         goals = {
             "widowx": (
                 session.widowx,
