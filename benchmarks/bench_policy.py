@@ -41,6 +41,7 @@ from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets import factory
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.optim import AdamWConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.factory import make_policy, make_pre_post_processors
@@ -116,9 +117,9 @@ class Trainer:
     """One training step as ``lerobot-train`` runs it: forward (under autocast when ``amp``), backward,
     gradient clipping, LeRobot's AdamW preset, the policy's ``update()`` hook."""
 
-    def __init__(self, policy, batch, device: str, amp: bool = False):
+    def __init__(self, policy, batch, device: str, amp: bool = False, preset=None):
         self.policy, self.batch, self.device, self.amp = policy, batch, device, amp
-        preset = policy.config.get_optimizer_preset()
+        preset = policy.config.get_optimizer_preset() if preset is None else preset
         self.optimizer = preset.build(policy.get_optim_params())
         self.clip = preset.grad_clip_norm
         policy.train()
@@ -245,10 +246,21 @@ def training_pair(bank, dataset_meta, preset: str, batch_size: int, device: str,
         "action_is_pad": torch.zeros(batch[ACTION].shape[:2], dtype=torch.bool, device=device),
     }
     per_model = PerModelPolicy(policy)
+    # The policy's step with LeRobot's own AdamWConfig (same hyperparameters; torch picks the
+    # implementation: the for-loop one on a CPU), against the preset's fused AdamW.
+    preset = cfg.get_optimizer_preset()
+    lerobot_adamw = AdamWConfig(
+        lr=preset.lr,
+        betas=preset.betas,
+        eps=preset.eps,
+        weight_decay=preset.weight_decay,
+        grad_clip_norm=preset.grad_clip_norm,
+    )
     return (
         Trainer(policy, batch, device, amp),
         Trainer(baseline, dbatch, device, amp),
         Trainer(per_model, batch, device, amp),
+        Trainer(policy, batch, device, amp, preset=lerobot_adamw),
     )
 
 
@@ -263,7 +275,9 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
         "and convolutions replayed alone, fp32, timed in the same interleaved rounds"
     )
     for preset, batch_size, steps in presets:
-        ours, theirs, per_model = training_pair(bank, dataset_meta, preset, batch_size, device, amp)
+        ours, theirs, per_model, lerobot_adamw = training_pair(
+            bank, dataset_meta, preset, batch_size, device, amp
+        )
         figures, runs, repeats = {}, {}, {}
         for name, trainer in (("egoavflow", ours), ("diffusion", theirs)):
             flops, calls = trainer.flops_and_gemms()
@@ -272,6 +286,7 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
             runs[name], runs[f"{name} GEMM"] = trainer.step, replay
             repeats[name] = repeats[f"{name} GEMM"] = steps
         runs["per-model"], repeats["per-model"] = per_model.step, steps
+        runs["lerobot adamw"], repeats["lerobot adamw"] = lerobot_adamw.step, steps
         rates = interleaved_rates(runs, repeats, device, rounds)
         for name in ("egoavflow", "diffusion"):
             f = figures[name]
@@ -293,7 +308,14 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
             f"{preset:>8} egoavflow's stacked step / one transformer per model: "
             f"{rates['egoavflow'] / rates['per-model']:.2f}x the steps/s ({rates['per-model']:.2f} steps/s)"
         )
-        del ours, theirs, per_model
+        plain = figures["egoavflow"]["flops"] * rates["lerobot adamw"]
+        print(
+            f"{preset:>8} egoavflow with LeRobot's AdamWConfig (torch's default implementation): "
+            f"{rates['lerobot adamw']:.2f} steps/s, achieved {plain / 1e9:.1f} GFLOP/s = "
+            f"{plain / e['gemm']:.0%} of its GEMM rate; the preset's fused AdamW: "
+            f"{rates['egoavflow'] / rates['lerobot adamw']:.2f}x the steps/s"
+        )
+        del ours, theirs, per_model, lerobot_adamw
 
 
 def profiled_step(trainer: Trainer) -> None:
@@ -317,7 +339,7 @@ def profile_training(bank, dataset_meta, device: str, presets) -> None:
     print("\n== profile of one training step (torch.profiler, self time per op class)")
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.startswith("cuda") else [])
     for preset, batch_size, _ in presets:
-        trainer, _, _ = training_pair(bank, dataset_meta, preset, batch_size, device, amp=False)
+        trainer, _, _, _ = training_pair(bank, dataset_meta, preset, batch_size, device, amp=False)
         policy = trainer.policy
         net = policy.models.net
         original = net.forward

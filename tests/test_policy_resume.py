@@ -87,3 +87,66 @@ def test_a_resumed_run_reproduces_the_uninterrupted_weights(tmp_path):
     want_opt = tensors(uninterrupted, "optimizer_state.safetensors")
     got_opt = tensors(final, "optimizer_state.safetensors")
     assert all(torch.equal(want_opt[key], got_opt[key]) for key in want_opt)
+
+
+def _tiny_policy():
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig, EgoAVFlowPolicy
+
+    from lerobot_egoavflow.features import ACTION, CAMERA_POSE, FLOW, STATE
+
+    cfg = EgoAVFlowConfig(
+        preset="small", hidden_dim=16, num_heads=2, horizon=8, n_action_steps=4, device="cpu"
+    )
+    cfg.input_features = {
+        STATE: PolicyFeature(FeatureType.STATE, (10,)),
+        FLOW: PolicyFeature(FeatureType.STATE, (3, 4)),
+        CAMERA_POSE: PolicyFeature(FeatureType.STATE, (9,)),
+    }
+    cfg.output_features = {ACTION: PolicyFeature(FeatureType.ACTION, (19,))}
+    torch.manual_seed(0)
+    return EgoAVFlowPolicy(cfg)
+
+
+def _steps(policy, optimizer, n: int, seed: int) -> None:
+    """``n`` AdamW steps on gradients drawn from ``seed`` (the same gradients for every optimizer)."""
+    g = torch.Generator().manual_seed(seed)
+    for _ in range(n):
+        for p in policy.get_optim_params():
+            p.grad = torch.randn(p.shape, generator=g)
+        optimizer.step()
+
+
+@pytest.mark.usefixtures("single_thread")
+@pytest.mark.parametrize(("saved", "resumed"), [("for-loop", "fused"), ("fused", "for-loop")])
+def test_adamw_state_resumes_across_implementations(tmp_path, saved, resumed):
+    """The policy's optimizer preset builds torch's AdamW with the implementation the config names; a
+    state saved by LeRobot's checkpointing from one implementation loads into another, which keeps
+    its own kernel, and the next steps follow the uninterrupted run's (the kernels round differently:
+    within 1e-6)."""
+    import copy
+    import dataclasses
+
+    from lerobot.optim.optimizers import load_optimizer_state, save_optimizer_state
+
+    def optimizer_for(policy, implementation):
+        preset = policy.config.get_optimizer_preset()
+        assert preset.type == "adamw_implemented"
+        return dataclasses.replace(preset, implementation=implementation).build(policy.get_optim_params())
+
+    policy = _tiny_policy()
+    optimizer = optimizer_for(policy, saved)
+    assert optimizer.defaults["fused"] == (saved == "fused")
+    _steps(policy, optimizer, 3, seed=1)
+    save_optimizer_state(optimizer, tmp_path)
+    resumed_policy = copy.deepcopy(policy)
+    _steps(policy, optimizer, 3, seed=2)
+
+    resumed_optimizer = load_optimizer_state(optimizer_for(resumed_policy, resumed), tmp_path)
+    for state in resumed_optimizer.state.values():
+        assert int(state["step"]) == 3
+    # The resumed optimizer runs the implementation it was built with, not the checkpoint's.
+    assert all(group["fused"] == (resumed == "fused") for group in resumed_optimizer.param_groups)
+    _steps(resumed_policy, resumed_optimizer, 3, seed=2)
+    for (key, want), got in zip(policy.named_parameters(), resumed_policy.parameters(), strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6, msg=key)
