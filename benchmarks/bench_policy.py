@@ -131,9 +131,13 @@ class Trainer:
 
     def step(self) -> None:
         self.forward_backward()
+        self.optimizer_step()
+        self.optimizer.zero_grad()
+
+    def optimizer_step(self) -> None:
+        """Gradient clipping, the AdamW step and the EMA update (the gradients are left in place)."""
         torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.clip)
         self.optimizer.step()
-        self.optimizer.zero_grad()
         if hasattr(self.policy, "update"):
             self.policy.update()
 
@@ -307,6 +311,26 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
         print(
             f"{preset:>8} egoavflow's stacked step / one transformer per model: "
             f"{rates['egoavflow'] / rates['per-model']:.2f}x the steps/s ({rates['per-model']:.2f} steps/s)"
+        )
+        # The weight passes alone (clipping, AdamW, EMA on the gradients of one backward), where the two
+        # optimizers differ: a whole step's time at the paper size varies more from round to round on
+        # a shared machine than this difference.
+        ours.forward_backward()
+        lerobot_adamw.forward_backward()
+        passes = interleaved_rates(
+            {"fused": ours.optimizer_step, "lerobot": lerobot_adamw.optimizer_step},
+            dict.fromkeys(("fused", "lerobot"), max(2, steps)),
+            device,
+            rounds,
+        )
+        ours.optimizer.zero_grad()
+        lerobot_adamw.optimizer.zero_grad()
+        fused_s, plain_s, step_s = 1 / passes["fused"], 1 / passes["lerobot"], 1 / rates["egoavflow"]
+        print(
+            f"{preset:>8} clipping + AdamW + EMA alone: {1e3 * fused_s:.1f} ms with the fused AdamW, "
+            f"{1e3 * plain_s:.1f} ms with LeRobot's AdamWConfig ({plain_s / fused_s:.2f}x); of the step "
+            f"({1e3 * step_s:.0f} ms) {fused_s / step_s:.1%}, so the fused AdamW makes the step "
+            f"{(step_s - fused_s + plain_s) / step_s:.2f}x as fast"
         )
         plain = figures["egoavflow"]["flops"] * rates["lerobot adamw"]
         print(

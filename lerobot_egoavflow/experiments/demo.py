@@ -32,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", type=Path, default=Path("outputs/demo"), help="where everything is written")
     p.add_argument("--task", default="spray", choices=["spray", "doll", "toilet_paper", "towel"])
     p.add_argument("--episodes", type=int, default=12, help="human demonstrations to simulate")
-    p.add_argument("--steps", type=int, default=1200, help="training steps of the small preset")
+    p.add_argument("--steps", type=int, default=1250, help="training steps of the small preset")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--eval-episodes", type=int, default=3, help="lerobot-eval episodes per method")
     p.add_argument("--seed", type=int, default=0)
