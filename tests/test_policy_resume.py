@@ -150,3 +150,10 @@ def test_adamw_state_resumes_across_implementations(tmp_path, saved, resumed):
     _steps(resumed_policy, resumed_optimizer, 3, seed=2)
     for (key, want), got in zip(policy.named_parameters(), resumed_policy.parameters(), strict=True):
         torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6, msg=key)
+
+
+def test_an_unknown_adamw_implementation_is_refused():
+    from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+
+    with pytest.raises(ValueError, match=r"optimizer_implementation must be one of .*got 'fast'"):
+        EgoAVFlowConfig(preset="small", optimizer_implementation="fast")
