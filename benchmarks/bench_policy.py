@@ -15,12 +15,14 @@ Figures, all measured in this run on the same synthetic data (``tests/policy_dat
    (27 frames decoded per sample); target: the video costs under 10 %;
 3. ``select_action`` latency with ``prior`` view sampling: one replan and the mean over H steps.
 
-Usage: ``python benchmarks/bench_policy.py [--threads 2] [--device cpu|cuda] [--only training] [--profile]``.
+Usage: ``python benchmarks/bench_policy.py [--threads 2] [--device cpu|cuda] [--only training] [--profile]
+[--compile]`` (``--compile``: also the step with the stacked transformer ``torch.compile``'d).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import logging
 import os
 import shutil
@@ -268,7 +270,9 @@ def training_pair(bank, dataset_meta, preset: str, batch_size: int, device: str,
     )
 
 
-def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, rounds: int = 3) -> None:
+def bench_training(
+    bank, dataset_meta, device: str, presets, amp: bool = False, rounds: int = 3, compile: bool = False
+) -> None:
     precision = "bf16 autocast" if amp else "fp32"
     print(
         f"\n== training steps/s, {precision} (same batches; diffusion: state + flow as environment state;"
@@ -291,6 +295,15 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
             repeats[name] = repeats[f"{name} GEMM"] = steps
         runs["per-model"], repeats["per-model"] = per_model.step, steps
         runs["lerobot adamw"], repeats["lerobot adamw"] = lerobot_adamw.step, steps
+        if compile:
+            # The same step on a copy of the policy whose stacked transformer is torch.compile'd.
+            compiled_policy = copy.deepcopy(ours.policy)
+            compiled_policy.models.net.compile()
+            compiled = Trainer(compiled_policy, ours.batch, device, amp)
+            t0 = time.perf_counter()
+            compiled.step()
+            print(f"{preset:>8} torch.compile: the first compiled step took {time.perf_counter() - t0:.0f} s")
+            runs["compiled"], repeats["compiled"] = compiled.step, steps
         rates = interleaved_rates(runs, repeats, device, rounds)
         for name in ("egoavflow", "diffusion"):
             f = figures[name]
@@ -339,6 +352,11 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
             f"{plain / e['gemm']:.0%} of its GEMM rate; the preset's fused AdamW: "
             f"{rates['egoavflow'] / rates['lerobot adamw']:.2f}x the steps/s"
         )
+        if compile:
+            print(
+                f"{preset:>8} egoavflow with its transformer compiled: {rates['compiled']:.2f} steps/s, "
+                f"{rates['compiled'] / rates['egoavflow']:.2f}x the eager steps/s"
+            )
         del ours, theirs, per_model, lerobot_adamw
 
 
@@ -524,6 +542,9 @@ def main() -> None:
         "--only", choices=("all", "training", "loading", "inference"), default="all", help="figures to run"
     )
     parser.add_argument("--profile", action="store_true", help="also profile one training step per preset")
+    parser.add_argument(
+        "--compile", action="store_true", help="also time the step with the stacked transformer compiled"
+    )
     parser.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds (best kept)")
     parser.add_argument("--presets", default="small,default", help="comma-separated presets to train")
     parser.add_argument("--small-steps", type=int, default=5, help="timed steps per round, small preset")
@@ -560,7 +581,7 @@ def main() -> None:
         if args.only in ("all", "inference"):
             bench_inference(bank, dataset.meta, args.device)
         if args.only in ("all", "training"):
-            bench_training(bank, dataset.meta, args.device, presets, rounds=args.rounds)
+            bench_training(bank, dataset.meta, args.device, presets, rounds=args.rounds, compile=args.compile)
             if args.device.startswith("cuda"):
                 bench_training(bank, dataset.meta, args.device, presets, amp=True, rounds=args.rounds)
             if args.profile:
