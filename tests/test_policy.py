@@ -90,7 +90,8 @@ def test_config_defaults_follow_the_paper_and_public_code():
     assert cfg.view_prediction_type == "epsilon"  # pi_v alone (docs/results.md)
     assert (cfg.num_candidates, cfg.svdd_eta, cfg.svdd_alpha) == (10, 1.0, 0.0)
     opt, sched = cfg.get_optimizer_preset(), cfg.get_scheduler_preset()
-    assert (type(opt).__name__, opt.lr, opt.weight_decay) == ("AdamWConfig", 1e-4, 1e-2)
+    assert (opt.type, opt.lr, opt.weight_decay) == ("adamw_implemented", 1e-4, 1e-2)
+    assert opt.implementation == "fused"  # torch's fused AdamW kernel, on CPUs too
     assert (sched.name, sched.num_warmup_steps) == ("cosine", 500)
     small = EgoAVFlowConfig(preset="small")
     assert (small.hidden_dim, small.num_layers, small.num_heads) == configuration.MODEL_PRESETS["small"]
