@@ -190,9 +190,7 @@ class EgoAVFlowConfig(PreTrainedConfig):
     optimizer_eps: float = 1e-8  # AdamW epsilon
     optimizer_weight_decay: float = 1e-2  # AdamW weight decay
     optimizer_grad_clip_norm: float = 10.0  # gradient clipping norm used by lerobot-train
-    # AdamW's implementation: "fused" (one kernel pass per tensor, CPU and GPU), "foreach" (multi-tensor
-    # ops, GPU) or "for-loop" (torch's per-tensor ops, LeRobot's AdamWConfig on a CPU).
-    optimizer_implementation: str = "fused"
+    optimizer_implementation: str = "fused"  # torch's AdamW kernel: "fused", "foreach" or "for-loop"
     scheduler_name: str = "cosine"  # diffusers learning-rate schedule
     scheduler_warmup_steps: int = 500  # warm-up steps of the schedule
 
