@@ -15,12 +15,14 @@ Figures, all measured in this run on the same synthetic data (``tests/policy_dat
    (27 frames decoded per sample); target: the video costs under 10 %;
 3. ``select_action`` latency with ``prior`` view sampling: one replan and the mean over H steps.
 
-Usage: ``python benchmarks/bench_policy.py [--threads 2] [--device cpu|cuda] [--only training] [--profile]``.
+Usage: ``python benchmarks/bench_policy.py [--threads 2] [--device cpu|cuda] [--only training] [--profile]
+[--compile]`` (``--compile``: also the step with the stacked transformer ``torch.compile``'d).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import logging
 import os
 import shutil
@@ -41,6 +43,7 @@ from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets import factory
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.optim import AdamWConfig
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.factory import make_policy, make_pre_post_processors
@@ -116,9 +119,9 @@ class Trainer:
     """One training step as ``lerobot-train`` runs it: forward (under autocast when ``amp``), backward,
     gradient clipping, LeRobot's AdamW preset, the policy's ``update()`` hook."""
 
-    def __init__(self, policy, batch, device: str, amp: bool = False):
+    def __init__(self, policy, batch, device: str, amp: bool = False, preset=None):
         self.policy, self.batch, self.device, self.amp = policy, batch, device, amp
-        preset = policy.config.get_optimizer_preset()
+        preset = policy.config.get_optimizer_preset() if preset is None else preset
         self.optimizer = preset.build(policy.get_optim_params())
         self.clip = preset.grad_clip_norm
         policy.train()
@@ -130,9 +133,13 @@ class Trainer:
 
     def step(self) -> None:
         self.forward_backward()
+        self.optimizer_step()
+        self.optimizer.zero_grad()
+
+    def optimizer_step(self) -> None:
+        """Gradient clipping, the AdamW step and the EMA update (the gradients are left in place)."""
         torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.clip)
         self.optimizer.step()
-        self.optimizer.zero_grad()
         if hasattr(self.policy, "update"):
             self.policy.update()
 
@@ -245,14 +252,27 @@ def training_pair(bank, dataset_meta, preset: str, batch_size: int, device: str,
         "action_is_pad": torch.zeros(batch[ACTION].shape[:2], dtype=torch.bool, device=device),
     }
     per_model = PerModelPolicy(policy)
+    # The policy's step with LeRobot's own AdamWConfig (same hyperparameters; torch picks the
+    # implementation: the for-loop one on a CPU), against the preset's fused AdamW.
+    preset = cfg.get_optimizer_preset()
+    lerobot_adamw = AdamWConfig(
+        lr=preset.lr,
+        betas=preset.betas,
+        eps=preset.eps,
+        weight_decay=preset.weight_decay,
+        grad_clip_norm=preset.grad_clip_norm,
+    )
     return (
         Trainer(policy, batch, device, amp),
         Trainer(baseline, dbatch, device, amp),
         Trainer(per_model, batch, device, amp),
+        Trainer(policy, batch, device, amp, preset=lerobot_adamw),
     )
 
 
-def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, rounds: int = 3) -> None:
+def bench_training(
+    bank, dataset_meta, device: str, presets, amp: bool = False, rounds: int = 3, compile: bool = False
+) -> None:
     precision = "bf16 autocast" if amp else "fp32"
     print(
         f"\n== training steps/s, {precision} (same batches; diffusion: state + flow as environment state;"
@@ -263,7 +283,9 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
         "and convolutions replayed alone, fp32, timed in the same interleaved rounds"
     )
     for preset, batch_size, steps in presets:
-        ours, theirs, per_model = training_pair(bank, dataset_meta, preset, batch_size, device, amp)
+        ours, theirs, per_model, lerobot_adamw = training_pair(
+            bank, dataset_meta, preset, batch_size, device, amp
+        )
         figures, runs, repeats = {}, {}, {}
         for name, trainer in (("egoavflow", ours), ("diffusion", theirs)):
             flops, calls = trainer.flops_and_gemms()
@@ -272,6 +294,16 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
             runs[name], runs[f"{name} GEMM"] = trainer.step, replay
             repeats[name] = repeats[f"{name} GEMM"] = steps
         runs["per-model"], repeats["per-model"] = per_model.step, steps
+        runs["lerobot adamw"], repeats["lerobot adamw"] = lerobot_adamw.step, steps
+        if compile:
+            # The same step on a copy of the policy whose stacked transformer is torch.compile'd.
+            compiled_policy = copy.deepcopy(ours.policy)
+            compiled_policy.models.net.compile()
+            compiled = Trainer(compiled_policy, ours.batch, device, amp)
+            t0 = time.perf_counter()
+            compiled.step()
+            print(f"{preset:>8} torch.compile: the first compiled step took {time.perf_counter() - t0:.0f} s")
+            runs["compiled"], repeats["compiled"] = compiled.step, steps
         rates = interleaved_rates(runs, repeats, device, rounds)
         for name in ("egoavflow", "diffusion"):
             f = figures[name]
@@ -293,7 +325,39 @@ def bench_training(bank, dataset_meta, device: str, presets, amp: bool = False, 
             f"{preset:>8} egoavflow's stacked step / one transformer per model: "
             f"{rates['egoavflow'] / rates['per-model']:.2f}x the steps/s ({rates['per-model']:.2f} steps/s)"
         )
-        del ours, theirs, per_model
+        # The weight passes alone (clipping, AdamW, EMA on the gradients of one backward), where the two
+        # optimizers differ: a whole step's time at the paper size varies more from round to round on
+        # a shared machine than this difference.
+        ours.forward_backward()
+        lerobot_adamw.forward_backward()
+        passes = interleaved_rates(
+            {"fused": ours.optimizer_step, "lerobot": lerobot_adamw.optimizer_step},
+            dict.fromkeys(("fused", "lerobot"), max(2, steps)),
+            device,
+            rounds,
+        )
+        ours.optimizer.zero_grad()
+        lerobot_adamw.optimizer.zero_grad()
+        fused_s, plain_s, step_s = 1 / passes["fused"], 1 / passes["lerobot"], 1 / rates["egoavflow"]
+        print(
+            f"{preset:>8} clipping + AdamW + EMA alone: {1e3 * fused_s:.1f} ms with the fused AdamW, "
+            f"{1e3 * plain_s:.1f} ms with LeRobot's AdamWConfig ({plain_s / fused_s:.2f}x); of the step "
+            f"({1e3 * step_s:.0f} ms) {fused_s / step_s:.1%}, so the fused AdamW makes the step "
+            f"{(step_s - fused_s + plain_s) / step_s:.2f}x as fast"
+        )
+        plain = figures["egoavflow"]["flops"] * rates["lerobot adamw"]
+        print(
+            f"{preset:>8} egoavflow with LeRobot's AdamWConfig (torch's default implementation): "
+            f"{rates['lerobot adamw']:.2f} steps/s, achieved {plain / 1e9:.1f} GFLOP/s = "
+            f"{plain / e['gemm']:.0%} of its GEMM rate; the preset's fused AdamW: "
+            f"{rates['egoavflow'] / rates['lerobot adamw']:.2f}x the steps/s"
+        )
+        if compile:
+            print(
+                f"{preset:>8} egoavflow with its transformer compiled: {rates['compiled']:.2f} steps/s, "
+                f"{rates['compiled'] / rates['egoavflow']:.2f}x the eager steps/s"
+            )
+        del ours, theirs, per_model, lerobot_adamw
 
 
 def profiled_step(trainer: Trainer) -> None:
@@ -317,7 +381,7 @@ def profile_training(bank, dataset_meta, device: str, presets) -> None:
     print("\n== profile of one training step (torch.profiler, self time per op class)")
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.startswith("cuda") else [])
     for preset, batch_size, _ in presets:
-        trainer, _, _ = training_pair(bank, dataset_meta, preset, batch_size, device, amp=False)
+        trainer, _, _, _ = training_pair(bank, dataset_meta, preset, batch_size, device, amp=False)
         policy = trainer.policy
         net = policy.models.net
         original = net.forward
@@ -478,6 +542,9 @@ def main() -> None:
         "--only", choices=("all", "training", "loading", "inference"), default="all", help="figures to run"
     )
     parser.add_argument("--profile", action="store_true", help="also profile one training step per preset")
+    parser.add_argument(
+        "--compile", action="store_true", help="also time the step with the stacked transformer compiled"
+    )
     parser.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds (best kept)")
     parser.add_argument("--presets", default="small,default", help="comma-separated presets to train")
     parser.add_argument("--small-steps", type=int, default=5, help="timed steps per round, small preset")
@@ -514,7 +581,7 @@ def main() -> None:
         if args.only in ("all", "inference"):
             bench_inference(bank, dataset.meta, args.device)
         if args.only in ("all", "training"):
-            bench_training(bank, dataset.meta, args.device, presets, rounds=args.rounds)
+            bench_training(bank, dataset.meta, args.device, presets, rounds=args.rounds, compile=args.compile)
             if args.device.startswith("cuda"):
                 bench_training(bank, dataset.meta, args.device, presets, amp=True, rounds=args.rounds)
             if args.profile:
