@@ -177,11 +177,10 @@ class EgoAVFlowConfig(PreTrainedConfig):
     robot: str = "widowx_ai"  # manipulation arm whose planning mesh occludes query points (RobotConfig name)
     T_marker_robot_base: list[list[float]] | None = None  # 4x4 robot base pose; None: the RobotConfig's
     use_robot_mesh: bool = True  # add the arm, posed by IK along the predicted actions, to the occluders
-    # How far the predicted gripper-equivalent pose sits behind the arm's tool point (along the tool's x,
-    # metres) when IK poses the arm: None takes the arm's (RobotConfig.T_tool_gripper) and is replaced by
-    # it, so config.json records the value planned with; 0 uses the pose as the tool pose, as checkpoints
-    # saved before this field did (LEGACY_DEFAULTS).
-    gripper_frame_offset_m: float | None = None
+    # When IK poses the arm, the predicted gripper-equivalent pose sits this far behind its tool point
+    # (tool x, metres). None is replaced by the arm's (RobotConfig.T_tool_gripper), so config.json records
+    # the value planned with; 0 uses the pose as the tool pose, as checkpoints saved without the field did.
+    gripper_frame_offset_m: float | None = None  # gripper-equivalent frame behind the tool point (m)
     scene_mesh_path: str | None = None  # mesh of the static scene (marker frame); None: TSDF or none
     tsdf_voxel_size: float = 0.01  # voxel size of the TSDF fused from depth observations, metres
 
