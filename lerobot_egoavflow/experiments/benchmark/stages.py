@@ -121,6 +121,23 @@ def stage_baseline_dataset(
     return root, repo_id
 
 
+def _run_train_args(config: BenchmarkConfig, steps: int, save_freq: int) -> list[str]:
+    """The ``lerobot-train`` arguments every policy of a run shares: its budget, data loading and seed."""
+    return [
+        f"--steps={steps}",
+        f"--save_freq={save_freq}",
+        f"--batch_size={config.batch_size}",
+        f"--num_workers={config.num_workers}",
+        "--env_eval_freq=0",
+        f"--log_freq={max(1, min(200, steps // 10))}",
+        f"--seed={config.train_seed}",
+        "--wandb.enable=false",
+        # The public code's 500 warm-up steps are for runs of tens of thousands of steps; a short run
+        # would spend most of it warming up.
+        f"--policy.scheduler_warmup_steps={warmup_steps(steps)}",
+    ]
+
+
 def _last_step(train_dir: Path) -> int:
     """The training step of lerobot-train's last checkpoint in ``train_dir`` (0 before the first)."""
     return lerobot_compat.last_training_step(train_dir)
@@ -161,17 +178,7 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
             f"--dataset.repo_id=egoavflow/sim_{task}",
             f"--dataset.root={dataset}",
             f"--output_dir={train_dir}",
-            f"--steps={steps}",
-            f"--save_freq={save_freq}",
-            f"--batch_size={config.batch_size}",
-            f"--num_workers={config.num_workers}",
-            "--env_eval_freq=0",
-            f"--log_freq={max(1, min(200, steps // 10))}",
-            f"--seed={config.train_seed}",
-            "--wandb.enable=false",
-            # The public code's 500 warm-up steps are for runs of tens of thousands of steps; a short
-            # run would spend most of it warming up.
-            f"--policy.scheduler_warmup_steps={warmup_steps(steps)}",
+            *_run_train_args(config, steps, save_freq),
         ]
         if config.hidden_dim is not None:
             cmd.append(f"--policy.hidden_dim={config.hidden_dim}")
@@ -243,15 +250,7 @@ def stage_baseline_train(
                 image_size=config.baseline_image_size,
                 device=config.resolved_device(),
             ),
-            f"--steps={steps}",
-            f"--save_freq={max(1, min(steps, 1000))}",
-            f"--batch_size={config.batch_size}",
-            f"--num_workers={config.num_workers}",
-            "--env_eval_freq=0",
-            f"--log_freq={max(1, min(200, steps // 10))}",
-            f"--seed={config.train_seed}",
-            "--wandb.enable=false",
-            f"--policy.scheduler_warmup_steps={warmup_steps(steps)}",
+            *_run_train_args(config, steps, max(1, min(steps, 1000))),
         ]
         run_logged(cmd, log, append=True)
     if _last_step(train_dir) < steps:
