@@ -26,3 +26,14 @@ def raw_template(tmp_path_factory):
     from raw_template import write_raw_template
 
     return write_raw_template(tmp_path_factory.mktemp("raw_template"))
+
+
+@pytest.fixture
+def simulator(tmp_path):
+    """trossen-arm-sim serving the WidowX AI's wire protocol on 127.0.0.1 (tests/hardware_sim.py)."""
+    pytest.importorskip("trossen_arm")
+    pytest.importorskip("trossen_arm_sim")
+    from hardware_sim import running_simulator
+
+    with running_simulator(tmp_path) as proc:
+        yield proc

@@ -270,14 +270,6 @@ def test_egoavflow_deploy_takes_lerobot_rollouts_arguments(monkeypatch, capsys):
 
 
 # ------------------------------------------------------------------------------------ end to end
-@pytest.fixture
-def simulator(tmp_path):
-    pytest.importorskip("trossen_arm")
-    pytest.importorskip("trossen_arm_sim")
-    from hardware_sim import running_simulator
-
-    with running_simulator(tmp_path) as proc:
-        yield proc
 
 
 ROLLOUT_TICKS = re.compile(r"deploy-sim tick (\d+)(?: \(replan\))?:")

@@ -61,16 +61,6 @@ def test_cli_style_configuration_parses():
     assert cfg.min_clearance_m == pytest.approx(0.08)
 
 
-@pytest.fixture
-def simulator(tmp_path):
-    pytest.importorskip("trossen_arm")
-    pytest.importorskip("trossen_arm_sim")
-    from hardware_sim import running_simulator
-
-    with running_simulator(tmp_path) as proc:
-        yield proc
-
-
 @pytest.mark.slow  # two trossen_arm_sim processes, serialised across checkouts by a lock
 def test_rig_drives_both_arms_and_holds_both_on_a_refusal(simulator, tmp_path, monkeypatch):
     from lerobot_egoavflow.hardware import WidowXAIConfig

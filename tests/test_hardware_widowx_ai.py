@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("trossen_arm")
 pytest.importorskip("trossen_arm_sim")
 
-from hardware_sim import HOST, TCP_PORT, TOLERANCE_RAD, port_open, running_simulator
+from hardware_sim import HOST, TCP_PORT, TOLERANCE_RAD, port_open
 
 from lerobot_egoavflow.hardware.widowx_ai import (
     ARM_JOINTS,
@@ -20,12 +20,6 @@ from lerobot_egoavflow.hardware.widowx_ai import (
     WidowXAI,
     WidowXAIConfig,
 )
-
-
-@pytest.fixture
-def simulator(tmp_path):
-    with running_simulator(tmp_path) as proc:
-        yield proc
 
 
 def _robot(tmp_path, **kw) -> WidowXAI:
