@@ -803,3 +803,23 @@ def test_live_perception_is_an_evaluation_variant():
     assert "live perception" in reports.variant_line(config.to_dict())
     with pytest.raises(ValueError, match="--perception must be 'truth' or 'live'"):
         BenchmarkConfig(perception="rig")
+
+
+def test_writers_of_one_json_file_at_once_each_replace_it_whole(tmp_path):
+    """One benchmark process per task shares the folder's config.json: concurrent writers of one file
+    never fail and leave one writer's whole content, and no temporary file behind."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from lerobot_egoavflow.experiments.benchmark.records import write_json
+
+    path = tmp_path / "config.json"
+    payloads = [{"writer": k, "data": list(range(2000))} for k in range(4)]
+
+    def write_many(payload: dict) -> None:
+        for _ in range(200):
+            write_json(path, payload)
+
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(write_many, payloads))  # re-raises a writer's error
+    assert json.loads(path.read_text()) in payloads
+    assert [p.name for p in tmp_path.iterdir()] == ["config.json"]

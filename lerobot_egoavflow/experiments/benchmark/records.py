@@ -7,6 +7,8 @@ what a record says when a field was not logged), so folders made before still re
 """
 
 import json
+import os
+import tempfile
 from pathlib import Path
 from typing import Any, NotRequired, TypedDict
 
@@ -143,10 +145,16 @@ def write_records(path: Path, records: list[EpisodeRecord]) -> None:
 
 
 def write_json(path: Path, data: Any) -> None:
-    """Write atomically: a crash never leaves half a file behind."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=json_default) + "\n")
-    tmp.replace(path)
+    """Write atomically: a crash never leaves half a file behind, and processes writing the same file
+    at once (one benchmark process per task shares ``config.json``) each replace it whole."""
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(data, indent=2, default=json_default) + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def json_default(x: Any) -> Any:
