@@ -356,26 +356,37 @@ def check_camera_motion(
     scale_estimated: bool,
     config: PlausibilityConfig,
 ) -> None:
-    """Refuse a SLAM trajectory whose motion (scale applied) disagrees with the motion the board shows."""
+    """Refuse a SLAM trajectory whose motion (scale applied) disagrees with the motion the board shows.
+
+    The board's camera poses carry their own noise (a distant or grazing board: 1-2 cm), which adds to
+    their spread: the SLAM's spread must lie between the board's spread net of that noise (the median
+    distance between the two trajectories frame by frame, in quadrature) and the board's spread, each
+    widened by ``slam_motion_ratio_max``. A camera that barely moves while the board poses jitter
+    passes; a SLAM trajectory in other units or of another recording does not."""
     if not config.enabled or len(T_marker_cam_board_k44) < 3:
         return
 
     def spread(p: np.ndarray) -> float:
         return float(np.median(np.linalg.norm(p - np.median(p, axis=0), axis=1)))
 
-    board = spread(np.asarray(T_marker_cam_board_k44)[:, :3, 3])
-    slam = spread(np.asarray(T_marker_cam_slam_k44)[:, :3, 3])
+    p_board_k3 = np.asarray(T_marker_cam_board_k44)[:, :3, 3]
+    p_slam_k3 = np.asarray(T_marker_cam_slam_k44)[:, :3, 3]
+    board, slam = spread(p_board_k3), spread(p_slam_k3)
     if board < config.slam_min_motion_m:
         return
-    ratio = slam / board
-    if max(ratio, 1.0 / max(ratio, 1e-12)) > config.slam_motion_ratio_max:
+    noise = float(np.median(np.linalg.norm(p_board_k3 - p_slam_k3, axis=1)))
+    board_net = float(np.sqrt(max(board**2 - noise**2, 0.0)))
+    high, low = slam > config.slam_motion_ratio_max * board, slam * config.slam_motion_ratio_max < board_net
+    if high or low:
+        ratio = slam / board_net if low else slam / board
         how = "fitted" if scale_estimated else "taken as metric"
         fix = "its scale fit failed" if scale_estimated else "it is not metric: use --slam-scale estimate"
         raise RawFormatError(
             name,
             "slam",
             "scale",
-            f"the camera moves {board * 1000:.0f} mm against the board but "
-            f"{slam * 1000:.0f} mm in the SLAM trajectory (x{ratio:.3g}, scale {scale:.4g} {how}; at most "
-            f"x{config.slam_motion_ratio_max:g} either way): {fix}, or the trajectory is another recording's",
+            f"the camera moves {board * 1000:.0f} mm against the board ({board_net * 1000:.0f} mm net of "
+            f"the board poses' {noise * 1000:.0f} mm disagreement) but {slam * 1000:.0f} mm in the SLAM "
+            f"trajectory (x{ratio:.3g}, scale {scale:.4g} {how}; at most x{config.slam_motion_ratio_max:g} "
+            f"either way): {fix}, or the trajectory is another recording's",
         )

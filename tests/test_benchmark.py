@@ -603,7 +603,7 @@ def test_oracle_tracking_feeds_the_policy_the_true_points_and_h_sets_the_replann
         np.testing.assert_allclose(observed, true, atol=1e-6)
     assert [rp["executed_steps"] for rp in record["replans"]] == [2, 2, 1]
     assert record["n_action_steps"] == 2 and record["oracle_tracking"] is True
-    with pytest.raises(ValueError, match=r"n_action_steps must be in \[1, horizon=24\], got 25"):
+    with pytest.raises(ValueError, match=r"n_action_steps must be in \[1, 24\] .*\(horizon 24\), got 25"):
         benchmark.PolicyRunner(model, env, n_action_steps=25)
 
 
@@ -781,6 +781,19 @@ def test_baseline_rollout_replaying_the_oracle_reaches_the_oracles_success(quick
     fractions = np.asarray(rec["visible_fraction"])
     assert rec["success_object_seen"] == bool(rec["task_achieved"] and np.all(fractions > 0))
     assert rec["success"] == bool(rec["task_achieved"] and np.all(fractions >= rec["in_view_threshold"]))
+
+
+@pytest.mark.slow
+def test_a_trained_baseline_executes_at_most_what_one_plan_holds(quick_run):
+    """H of a baseline (LeRobot's diffusion) is bounded by its horizon past the observation window."""
+    from lerobot_egoavflow.experiments.benchmark.baselines import DiffusionRobotPolicy
+
+    model = stages.trained_policy_dir(quick_run / TASK / "train_points_diffusion")
+    cfg = DiffusionRobotPolicy(model).config
+    longest = cfg.horizon - cfg.n_obs_steps + 1
+    assert DiffusionRobotPolicy(model, n_action_steps=longest).config.n_action_steps == longest
+    with pytest.raises(ValueError, match=rf"must be in \[1, {longest}\] for this diffusion policy"):
+        DiffusionRobotPolicy(model, n_action_steps=longest + 1)
 
 
 def test_live_perception_is_an_evaluation_variant():

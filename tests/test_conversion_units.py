@@ -319,3 +319,44 @@ def test_frames_decode_in_place_including_one_that_starts_with_the_not_decoded_m
     files = reader.frame_files(folder)
     got = reader.load_frames("rgb", files, cv2.IMREAD_COLOR_RGB, (12, 16, 3), np.uint8, lambda img, f: None)
     np.testing.assert_array_equal(got, frames)
+
+
+def _camera_path_k44(spread_m: float, n: int) -> np.ndarray:
+    """Camera poses (marker frame) along a smooth head path whose positions spread by ``spread_m``."""
+    t = np.linspace(0.0, 2 * np.pi, n)
+    path = np.stack([np.cos(t), np.sin(2 * t), 0.3 * np.sin(t)], axis=1)
+    path *= spread_m / np.median(np.linalg.norm(path - np.median(path, axis=0), axis=1))
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, 3] = path + np.array([0.0, -0.3, 0.5])
+    return T
+
+
+@pytest.mark.parametrize(
+    ("motion_m", "noise_m", "slam_scale", "refused"),
+    [
+        (0.012, 0.018, 1.0, False),  # a still head, jittering board poses: the SLAM is right
+        (0.060, 0.015, 1.0, False),
+        (0.060, 0.002, 1.3, False),  # within the allowed x1.5
+        (0.060, 0.015, 0.25, True),  # a trajectory in other units taken as metric
+        (0.060, 0.015, 2.5, True),
+        (0.012, 0.018, 3.0, True),
+    ],
+)
+def test_camera_motion_check_counts_the_board_poses_noise(motion_m, noise_m, slam_scale, refused):
+    """Known answers: the SLAM trajectory is the true path scaled, the board's poses the true path plus
+    Gaussian noise; the check refuses exactly the scales outside x1.5, whatever the board's noise."""
+    from lerobot_egoavflow.conversion.quality import PlausibilityConfig, check_camera_motion
+
+    rng = np.random.default_rng(3)
+    T_true = _camera_path_k44(motion_m, 40)
+    T_board = T_true.copy()
+    T_board[:, :3, 3] += rng.normal(0.0, noise_m / 1.54, size=(40, 3))  # median 3-D norm = noise_m
+    T_slam = T_true.copy()
+    centre = np.median(T_true[:, :3, 3], axis=0)
+    T_slam[:, :3, 3] = centre + slam_scale * (T_true[:, :3, 3] - centre)
+    config = PlausibilityConfig()
+    if refused:
+        with pytest.raises(RawFormatError, match=r"slam.*scale.*net of the board poses"):
+            check_camera_motion("ep", T_board, T_slam, 1.0, False, config)
+    else:
+        check_camera_motion("ep", T_board, T_slam, 1.0, False, config)

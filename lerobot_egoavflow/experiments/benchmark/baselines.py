@@ -138,20 +138,12 @@ class DiffusionRobotPolicy:
     preprocessor -> ``select_action`` -> postprocessor)."""
 
     def __init__(self, policy_dir: Path, device: str = "cpu", n_action_steps: int | None = None):
-        from lerobot.configs import PreTrainedConfig
         from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
         from lerobot.policies.factory import make_pre_post_processors
 
-        cfg = PreTrainedConfig.from_pretrained(policy_dir)
-        cfg.device = device
-        if n_action_steps is not None:
-            longest = cfg.horizon - cfg.n_obs_steps + 1
-            if not 1 <= n_action_steps <= longest:
-                raise ValueError(
-                    f"{policy_dir}: n_action_steps must be in [1, {longest}] for this baseline "
-                    f"(horizon {cfg.horizon}, {cfg.n_obs_steps} observation steps), got {n_action_steps}"
-                )
-            cfg.n_action_steps = n_action_steps
+        from lerobot_egoavflow.experiments.benchmark.rollout import evaluation_policy_config
+
+        cfg = evaluation_policy_config(policy_dir, device, n_action_steps)
         self.config = cfg
         self.policy = DiffusionPolicy.from_pretrained(policy_dir, config=cfg)
         self.policy.eval()

@@ -15,6 +15,31 @@ from lerobot_egoavflow.experiments.benchmark.config import BASELINE_METHODS, MET
 from lerobot_egoavflow.experiments.benchmark.records import SCHEMA_VERSION, EpisodeRecord
 
 
+def evaluation_policy_config(policy_dir: Path, device: str, n_action_steps: int | None = None):
+    """A trained policy's saved config for evaluation on ``device``, with H (the steps executed from
+    each plan) overridden when given: at most what one plan holds, the whole horizon for EgoAVFlow,
+    the horizon past the observation window's last step for LeRobot's ``diffusion``."""
+    from lerobot.configs import PreTrainedConfig
+
+    cfg = PreTrainedConfig.from_pretrained(policy_dir)
+    cfg.device = device
+    if n_action_steps is not None:
+        if cfg.type == "diffusion":
+            longest, what = (
+                cfg.horizon - cfg.n_obs_steps + 1,
+                (f"horizon {cfg.horizon}, {cfg.n_obs_steps} observation steps"),
+            )
+        else:
+            longest, what = cfg.horizon, f"horizon {cfg.horizon}"
+        if not 1 <= n_action_steps <= longest:
+            raise ValueError(
+                f"{policy_dir}: n_action_steps must be in [1, {longest}] for this {cfg.type} policy "
+                f"({what}), got {n_action_steps}"
+            )
+        cfg.n_action_steps = n_action_steps
+    return cfg
+
+
 class PolicyRunner:
     """One trained policy with LeRobot's processors, driving an :class:`EgoAVFlowEnv` episode by episode.
 
@@ -34,22 +59,13 @@ class PolicyRunner:
     ):
         """``n_action_steps`` overrides the trained H; ``oracle_tracking`` replaces the policy's flow
         observation by perfect tracking (:meth:`EgoAVFlowEnv.perfect_flow_observation`)."""
-        from lerobot.configs import PreTrainedConfig
         from lerobot.envs.factory import make_env_pre_post_processors
         from lerobot.policies.factory import make_pre_post_processors
 
         from lerobot_egoavflow.envs.configuration_egoavflow_env import EgoAVFlowEnvConfig
         from lerobot_egoavflow.policies.egoavflow import EgoAVFlowPolicy
 
-        policy_cfg = PreTrainedConfig.from_pretrained(policy_dir)
-        policy_cfg.device = device
-        if n_action_steps is not None:
-            if not 1 <= n_action_steps <= policy_cfg.horizon:
-                raise ValueError(
-                    f"{policy_dir}: n_action_steps must be in [1, horizon={policy_cfg.horizon}], "
-                    f"got {n_action_steps}"
-                )
-            policy_cfg.n_action_steps = n_action_steps
+        policy_cfg = evaluation_policy_config(policy_dir, device, n_action_steps)
         self.oracle_tracking = oracle_tracking
         self.policy = EgoAVFlowPolicy.from_pretrained(policy_dir, config=policy_cfg)
         self.policy.eval()
