@@ -153,7 +153,7 @@ class PlausibilityConfig:
     # Camera motion in the SLAM trajectory (scale applied) against the motion the board shows: the
     # median distance of the camera positions from their median, over the frames with a board pose.
     slam_motion_ratio_max: float = 1.5  # ratio (or its inverse) above which the trajectory is refused
-    slam_min_motion_m: float = 0.02  # below this board motion the ratio is not tested (too noisy)
+    slam_min_motion_m: float = 0.02  # below this RMS board motion the scale is not tested (too noisy)
 
 
 # Sizes a tracker's input is commonly resized to (width, height), smallest first after the image's own.
@@ -358,35 +358,34 @@ def check_camera_motion(
 ) -> None:
     """Refuse a SLAM trajectory whose motion (scale applied) disagrees with the motion the board shows.
 
-    The board's camera poses carry their own noise (a distant or grazing board: 1-2 cm), which adds to
-    their spread: the SLAM's spread must lie between the board's spread net of that noise (the median
-    distance between the two trajectories frame by frame, in quadrature) and the board's spread, each
-    widened by ``slam_motion_ratio_max``. A camera that barely moves while the board poses jitter
-    passes; a SLAM trajectory in other units or of another recording does not."""
+    The board's camera positions are regressed on the SLAM's (both about their means, least squares:
+    the board poses' own noise, 1-2 cm for a distant or grazing board, adds variance but no bias); the
+    trajectory is refused when the slope is outside ``slam_motion_ratio_max`` either way by more than
+    two standard errors. A scale fitted to the same detections agrees by construction; a trajectory
+    taken as metric in other units does not, however little the camera moves against the noise."""
     if not config.enabled or len(T_marker_cam_board_k44) < 3:
         return
-
-    def spread(p: np.ndarray) -> float:
-        return float(np.median(np.linalg.norm(p - np.median(p, axis=0), axis=1)))
-
-    p_board_k3 = np.asarray(T_marker_cam_board_k44)[:, :3, 3]
-    p_slam_k3 = np.asarray(T_marker_cam_slam_k44)[:, :3, 3]
-    board, slam = spread(p_board_k3), spread(p_slam_k3)
-    if board < config.slam_min_motion_m:
+    p_board_k3 = np.asarray(T_marker_cam_board_k44, dtype=np.float64)[:, :3, 3]
+    p_slam_k3 = np.asarray(T_marker_cam_slam_k44, dtype=np.float64)[:, :3, 3]
+    a_k3, b_k3 = p_slam_k3 - p_slam_k3.mean(axis=0), p_board_k3 - p_board_k3.mean(axis=0)
+    board_rms = float(np.sqrt((b_k3**2).sum(axis=1).mean()))
+    slam_ss = float((a_k3**2).sum())
+    if board_rms < config.slam_min_motion_m or slam_ss <= 0.0:
         return
-    noise = float(np.median(np.linalg.norm(p_board_k3 - p_slam_k3, axis=1)))
-    board_net = float(np.sqrt(max(board**2 - noise**2, 0.0)))
-    high, low = slam > config.slam_motion_ratio_max * board, slam * config.slam_motion_ratio_max < board_net
-    if high or low:
-        ratio = slam / board_net if low else slam / board
+    slope = float((a_k3 * b_k3).sum()) / slam_ss
+    residual_var = float(((b_k3 - slope * a_k3) ** 2).sum()) / max(a_k3.size - 1, 1)
+    se = float(np.sqrt(residual_var / slam_ss))
+    r = config.slam_motion_ratio_max
+    if slope - 2 * se > r or slope + 2 * se < 1.0 / r:
+        slam_rms = float(np.sqrt(slam_ss / len(a_k3)))
         how = "fitted" if scale_estimated else "taken as metric"
         fix = "its scale fit failed" if scale_estimated else "it is not metric: use --slam-scale estimate"
         raise RawFormatError(
             name,
             "slam",
             "scale",
-            f"the camera moves {board * 1000:.0f} mm against the board ({board_net * 1000:.0f} mm net of "
-            f"the board poses' {noise * 1000:.0f} mm disagreement) but {slam * 1000:.0f} mm in the SLAM "
-            f"trajectory (x{ratio:.3g}, scale {scale:.4g} {how}; at most x{config.slam_motion_ratio_max:g} "
-            f"either way): {fix}, or the trajectory is another recording's",
+            f"the camera moves {board_rms * 1000:.0f} mm (RMS) against the board but "
+            f"{slam_rms * 1000:.0f} mm in the SLAM trajectory: the board's camera positions follow the "
+            f"SLAM's at x{slope:.3g} (+- {2 * se:.2g}, scale {scale:.4g} {how}; at most x{r:g} either "
+            f"way): {fix}, or the trajectory is another recording's",
         )

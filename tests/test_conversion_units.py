@@ -343,8 +343,9 @@ def _camera_path_k44(spread_m: float, n: int) -> np.ndarray:
     ],
 )
 def test_camera_motion_check_counts_the_board_poses_noise(motion_m, noise_m, slam_scale, refused):
-    """Known answers: the SLAM trajectory is the true path scaled, the board's poses the true path plus
-    Gaussian noise; the check refuses exactly the scales outside x1.5, whatever the board's noise."""
+    """Known answers: the SLAM trajectory is the true path scaled (taken as metric), the board's poses
+    the true path plus Gaussian noise; the check refuses exactly the scales outside x1.5, whatever the
+    board's noise."""
     from lerobot_egoavflow.conversion.quality import PlausibilityConfig, check_camera_motion
 
     rng = np.random.default_rng(3)
@@ -356,7 +357,7 @@ def test_camera_motion_check_counts_the_board_poses_noise(motion_m, noise_m, sla
     T_slam[:, :3, 3] = centre + slam_scale * (T_true[:, :3, 3] - centre)
     config = PlausibilityConfig()
     if refused:
-        with pytest.raises(RawFormatError, match=r"slam.*scale.*net of the board poses"):
+        with pytest.raises(RawFormatError, match=r"slam.*scale.*follow the SLAM's at x"):
             check_camera_motion("ep", T_board, T_slam, 1.0, False, config)
     else:
         check_camera_motion("ep", T_board, T_slam, 1.0, False, config)
