@@ -2,7 +2,10 @@
 
 It renders a camera of a scene a running MuJoCo backend published (``z1.MUJOCO_SCENES``), colour
 as (H, W, 3) uint8 and, like LeRobot's RealSense camera, depth as (H, W, 1) uint16 millimetres.
-Rendering uses MuJoCo's OpenGL renderer (``MUJOCO_GL=egl`` headless).
+Rendering uses MuJoCo's OpenGL renderer (``MUJOCO_GL=egl`` headless); a task scene
+(``--robot.z1.mujoco_task``) is rendered by the sim env's ray-cast camera instead, with the D435's
+intrinsics scaled to the configured 4:3 size (:meth:`RigTaskScene.camera`) and the objects' printed
+texture the live tracker locks on to.
 """
 
 from __future__ import annotations
@@ -51,7 +54,11 @@ class MujocoCamera(Camera):
         from lerobot_egoavflow.hardware.z1 import MUJOCO_SCENES
 
         found = []
-        for scene, (model, _, _) in MUJOCO_SCENES.items():
+        for scene, published in MUJOCO_SCENES.items():
+            if published.task_scene is not None:
+                found.append({"type": "egoavflow_mujoco", "id": f"{scene}/d435"})
+                continue
+            model = published.model
             for i in range(model.ncam):
                 found.append({"type": "egoavflow_mujoco", "id": f"{scene}/{mujoco.mj_id2name(model, 7, i)}"})
         return found
@@ -66,18 +73,27 @@ class MujocoCamera(Camera):
                 f"{self}: no MuJoCo scene {self.config.scene!r} is running (connect a z1 robot with "
                 f"backend=mujoco first); running: {sorted(MUJOCO_SCENES)}"
             )
-        self._scene = MUJOCO_SCENES[self.config.scene]
-        model = self._scene[0]
-        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, self.config.camera) < 0:
-            raise ValueError(f"{self}: the scene has no camera {self.config.camera!r}")
-        self._renderer = mujoco.Renderer(model, self.height, self.width)
+        scene = MUJOCO_SCENES[self.config.scene]
+        if scene.task_scene is not None:
+            if self.config.camera != "d435":
+                raise ValueError(f"{self}: a task scene has one camera, 'd435'")
+            scene.task_scene.camera(self.width, self.height)  # a 4:3 size, or a clear error
+            self._renderer = scene.task_scene
+        else:
+            if mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_CAMERA, self.config.camera) < 0:
+                raise ValueError(f"{self}: the scene has no camera {self.config.camera!r}")
+            self._renderer = mujoco.Renderer(scene.model, self.height, self.width)
+        self._scene = scene
         if warmup:
             self.read()
 
     def _render(self, depth: bool) -> np.ndarray:
         if not self.is_connected:
             raise ConnectionError(f"{self} is not connected")
-        _, data, lock = self._scene
+        if self._scene.task_scene is not None:
+            rgb, depth_m = self._scene.task_scene.render(self.width, self.height)
+            return depth_m if depth else rgb
+        _, data, lock, _ = self._scene
         with lock:
             self._renderer.update_scene(data, camera=self.config.camera)
         if depth:
@@ -103,7 +119,7 @@ class MujocoCamera(Camera):
         return self.read()
 
     def disconnect(self) -> None:
-        if self._renderer is not None:
+        if self._renderer is not None and self._scene.task_scene is None:
             self._renderer.close()
         self._renderer = None
         self._scene = None

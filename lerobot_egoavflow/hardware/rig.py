@@ -11,6 +11,11 @@ targets. The extrinsics (both bases in the marker frame, the D435 on the Z1's fl
 Under ``lerobot-rollout`` the EgoAVFlow policy's rig steps (``processor_egoavflow``) turn these
 features into the policy's and its plan into these actions; after each send the rig closes that tick
 (:func:`finish_rig_tick`), which logs the tick's timing.
+
+Simulated (``--robot.widowx.ip_address=127.0.0.1`` to ``trossen_arm_sim``, ``--robot.z1.backend=mujoco``,
+an ``egoavflow_mujoco`` camera), ``--robot.z1.mujoco_task=spray`` puts the rig in that sim task's
+scene (:mod:`lerobot_egoavflow.hardware.task_scene`): the rig poses the scene's WidowX AI from the
+joints it reads from the controller before every render, so the D435 sees both arms and the task.
 """
 
 from __future__ import annotations
@@ -60,7 +65,12 @@ class EgoAVFlowRigConfig(RobotConfig):
     # Z1 joints (rad) the camera arm moves to on connect, in guarded steps over `ready_time_s` (e.g. a
     # view of the workspace before a rollout); None: both arms stay where they are.
     z1_ready_qpos: list[float] | None = None
+    # WidowX joints (rad, 6) it moves to on connect, gripper open, before the Z1's; None: it stays.
+    widowx_ready_qpos: list[float] | None = None
     ready_time_s: float = 2.0
+    # Log each tick's joint targets, what the guards let through and the joints measured before sending,
+    # per arm (INFO).
+    log_joints: bool = False
 
 
 class EgoAVFlowRig(Robot):
@@ -150,7 +160,11 @@ class EgoAVFlowRig(Robot):
             self.cameras = make_cameras_from_configs(self.config.cameras)
             for cam in self.cameras.values():
                 cam.connect()
+            self._check_task_scene()
+            self._pose_task_scene()
             self.configure()
+            if self.config.widowx_ready_qpos is not None:
+                self._move_widowx_to_ready()
             if self.config.z1_ready_qpos is not None:
                 self._move_z1_to_ready()
         except BaseException:
@@ -179,6 +193,42 @@ class EgoAVFlowRig(Robot):
         self.safe = SafeTargets(guard, q)
         # The policy's joint-target step keeps its steps under these caps.
         register_rig_step_caps(self.id, {name: g.max_step for name, g in guard.arms.items()})
+
+    def _check_task_scene(self) -> None:
+        """A simulated task scene places the WidowX's base; the calibration in use must agree."""
+        scene = self.z1.task_scene
+        if scene is None or self.config.widowx.T_marker_base is None:
+            return
+        T = np.asarray(self.config.widowx.T_marker_base, dtype=np.float64).reshape(4, 4)
+        if not np.allclose(T, scene.T_marker_widowx_base, atol=1e-3):
+            raise ValueError(
+                f"{self}: the calibration's T_marker_widowx_base is not where the "
+                f"{self.config.z1.mujoco_task!r} task scene stands the WidowX AI: "
+                f"{scene.T_marker_widowx_base[:3, 3].round(4).tolist()} "
+                "(marker frame, m); calibrate the simulated rig with the scene's placements"
+            )
+
+    def _pose_task_scene(self, wx_obs: dict | None = None) -> None:
+        """Pose a simulated task scene's WidowX from the controller's readings (no-op on hardware)."""
+        scene = self.z1.task_scene
+        if scene is None:
+            return
+        wx_obs = self.widowx.get_observation() if wx_obs is None else wx_obs
+        scene.pose_widowx(np.array([wx_obs[f"{j}.pos"] for j in ARM_JOINTS]), wx_obs["gripper.pos"])
+
+    def _move_widowx_to_ready(self) -> None:
+        """Move the WidowX to ``widowx_ready_qpos`` (gripper open) in guarded steps, then restart the
+        rig's safe targets."""
+        q_goal = np.asarray(self.config.widowx_ready_qpos, dtype=np.float64)
+        if q_goal.shape != (len(ARM_JOINTS),):
+            raise ValueError(f"{self}: widowx_ready_qpos must have {len(ARM_JOINTS)} values, got {q_goal}")
+        self.widowx.move_to(q_goal, self.config.widowx.gripper_open_m, duration_s=self.config.ready_time_s)
+        if self.widowx.last_refusals:
+            raise RuntimeError(
+                f"{self}: the move to widowx_ready_qpos was refused: {self.widowx.last_refusals}"
+            )
+        self._pose_task_scene()
+        self.configure()
 
     def _move_z1_to_ready(self) -> None:
         """Ramp the Z1 to ``z1_ready_qpos`` through its guards, then restart the rig's safe targets."""
@@ -210,7 +260,9 @@ class EgoAVFlowRig(Robot):
 
     def get_observation(self) -> dict:
         start = time.perf_counter()
-        obs = {f"widowx.{k}": v for k, v in self.widowx.get_observation().items()}
+        wx_obs = self.widowx.get_observation()
+        self._pose_task_scene(wx_obs)
+        obs = {f"widowx.{k}": v for k, v in wx_obs.items()}
         obs.update({f"z1.{k}": v for k, v in self.z1.get_observation().items()})
         for key, cam in self.cameras.items():
             obs[key] = cam.async_read()
@@ -229,7 +281,18 @@ class EgoAVFlowRig(Robot):
             "widowx": np.array([action[f"widowx.{j}.pos"] for j in ARM_JOINTS]),
             "z1": np.array([action[f"z1.{j}.pos"] for j in Z1_D435.joint_names]),
         }
-        q_send, self.last_refusals = self.safe.step(q, q_currents=self._joints())
+        q_now = self._joints()
+        q_send, self.last_refusals = self.safe.step(q, q_currents=q_now)
+        if self.config.log_joints:
+            for arm in ("widowx", "z1"):
+                logger.info(
+                    "%s %s joints: target %s, sent %s, measured %s",
+                    self.id,
+                    arm,
+                    np.round(q[arm], 4).tolist(),
+                    np.round(q_send[arm], 4).tolist(),
+                    np.round(q_now[arm], 4).tolist(),
+                )
         wx_action = {f"{j}.pos": float(v) for j, v in zip(ARM_JOINTS, q_send["widowx"], strict=True)}
         wx_action["gripper.pos"] = float(action["widowx.gripper.pos"])
         z1_action = {f"{j}.pos": float(v) for j, v in zip(Z1_D435.joint_names, q_send["z1"], strict=True)}

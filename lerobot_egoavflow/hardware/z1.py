@@ -5,7 +5,9 @@ Unitree's ``z1_sdk`` (built from source, it talks UDP to Unitree's ``z1_controll
 PyPI and is imported only when this backend connects). ``backend="mujoco"`` runs the project's Z1 +
 D435 model (``configs/robots/z1_d435.urdf``) under position control, with a ``d435`` MuJoCo camera at
 the optical frame that :class:`~lerobot_egoavflow.hardware.mujoco_camera.MujocoCamera` renders, for
-tests and dry runs without the arm. Targets pass the guards before either backend sees them.
+tests and dry runs without the arm; with ``mujoco_task`` the simulated Z1 stands in a sim task's scene
+(:mod:`lerobot_egoavflow.hardware.task_scene`: the env's table, fixtures and object, the WidowX AI
+posed from the rig's readings). Targets pass the guards before either backend sees them.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import math
 import sys
 import threading
 from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 from lerobot.robots import Robot, RobotConfig
@@ -34,8 +37,18 @@ SDK_HELP = (
     "--robot.backend=mujoco."
 )
 
-# Scenes of running MuJoCo backends by name, for the MuJoCo camera: (model, data, lock).
-MUJOCO_SCENES: dict[str, tuple] = {}
+
+class PublishedScene(NamedTuple):
+    """A running MuJoCo backend's scene for the MuJoCo camera; ``task_scene`` renders a task scene."""
+
+    model: Any
+    data: Any
+    lock: threading.Lock
+    task_scene: Any = None  # a RigTaskScene, or None (the plain scene's own `d435` OpenGL camera)
+
+
+# Scenes of running MuJoCo backends by name, for the MuJoCo camera.
+MUJOCO_SCENES: dict[str, PublishedScene] = {}
 
 
 @RobotConfig.register_subclass("z1")
@@ -60,12 +73,20 @@ class Z1Config(RobotConfig):
     T_marker_base: list[float] | None = None
     # Name under which the MuJoCo backend publishes its scene for `egoavflow_mujoco` cameras.
     mujoco_scene: str = "z1"
+    # MuJoCo backend: a sim task (`spray`, `doll`, `toilet_paper`, `towel`) whose scene the Z1 stands
+    # in (table, board, fixtures, the object, the WidowX AI posed from the rig's readings; the Z1's
+    # base is that task's); None: the Z1 and a plain floor.
+    mujoco_task: str | None = None
+    # The object's start in its fixture, drawn as the sim env's reset(seed=...) draws it.
+    mujoco_task_seed: int = 0
     cameras: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.backend not in ("sdk", "mujoco"):
             raise ValueError(f"z1: backend must be 'sdk' or 'mujoco', got {self.backend!r}")
+        if self.mujoco_task is not None and self.backend != "mujoco":
+            raise ValueError(f"z1: mujoco_task needs backend='mujoco', got backend={self.backend!r}")
 
 
 class _SDKBackend:
@@ -123,15 +144,28 @@ class _MujocoBackend:
         import mujoco
 
         self.mujoco = mujoco
-        self.model, self.data = build_z1_mujoco()
-        self.lock = threading.Lock()
-        self.qpos = [self.model.joint(j).qposadr[0] for j in Z1_D435.joint_names]
-        self.act = [self.model.actuator(j).id for j in Z1_D435.joint_names]
-        self.data.qpos[self.qpos] = Z1_D435.home
-        self.data.ctrl[self.act] = Z1_D435.home
-        mujoco.mj_forward(self.model, self.data)
+        self.task_scene = None
+        if config.mujoco_task is None:
+            self.model, self.data = build_z1_mujoco()
+            self.lock = threading.Lock()
+            self.qpos = [self.model.joint(j).qposadr[0] for j in Z1_D435.joint_names]
+            self.act = [self.model.actuator(j).id for j in Z1_D435.joint_names]
+            self.data.qpos[self.qpos] = Z1_D435.home
+            self.data.ctrl[self.act] = Z1_D435.home
+            mujoco.mj_forward(self.model, self.data)
+        else:
+            from lerobot_egoavflow.hardware.task_scene import RigTaskScene
+
+            self.task_scene = RigTaskScene(config.mujoco_task, config.mujoco_task_seed)
+            self.model, self.data, self.lock = (
+                self.task_scene.model,
+                self.task_scene.data,
+                self.task_scene.lock,
+            )
+            self.qpos = list(self.task_scene.z1.qpos_adr)
+            self.act = list(self.task_scene.z1.actuators)
         self.name = config.mujoco_scene
-        MUJOCO_SCENES[self.name] = (self.model, self.data, self.lock)
+        MUJOCO_SCENES[self.name] = PublishedScene(self.model, self.data, self.lock, self.task_scene)
 
     def read(self) -> np.ndarray:
         with self.lock:
@@ -147,6 +181,7 @@ class _MujocoBackend:
                 self.data.ctrl[self.act] = q0 + (q_d - q0) * i / n
                 self.mujoco.mj_step(self.model, self.data)
             self.mujoco.mj_step(self.model, self.data, nstep=n)  # settle
+            self.mujoco.mj_kinematics(self.model, self.data)  # poses of the final state, for the camera
 
     def close(self) -> None:
         MUJOCO_SCENES.pop(self.name, None)
@@ -200,8 +235,24 @@ class Z1(Robot):
             else tuple(v * c.goal_time_s for v in Z1_D435.velocity_limits)
         )
         T = None if c.T_marker_base is None else np.asarray(c.T_marker_base, dtype=np.float64).reshape(4, 4)
+        scene = self.task_scene
+        if scene is not None:  # the simulated arm stands where the task scene put it
+            if T is not None and not np.allclose(T, scene.T_marker_z1_base, atol=1e-3):
+                raise ValueError(
+                    f"{self}: T_marker_base (the calibration's T_marker_z1_base) is not where the "
+                    f"{c.mujoco_task!r} task scene stands the Z1: "
+                    f"{scene.T_marker_z1_base[:3, 3].round(4).tolist()} "
+                    "(marker frame, m); calibrate the simulated rig with the scene's placements"
+                )
+            T = scene.T_marker_z1_base
         cfg = ArmGuardConfig(max_step_rad=step, workspace_min=c.workspace_min, workspace_max=c.workspace_max)
         return ArmGuard(Z1_D435, cfg, T_marker_base=T, name=self.name)
+
+    @property
+    def task_scene(self):
+        """The MuJoCo backend's task scene (:class:`~lerobot_egoavflow.hardware.task_scene.RigTaskScene`),
+        or None."""
+        return getattr(self.backend, "task_scene", None)
 
     def configure(self) -> None:
         self.safe = SafeTargets(RigGuard({self.name: self.arm_guard()}), {self.name: self.backend.read()})
