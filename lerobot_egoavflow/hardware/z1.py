@@ -181,7 +181,6 @@ class _MujocoBackend:
                 self.data.ctrl[self.act] = q0 + (q_d - q0) * i / n
                 self.mujoco.mj_step(self.model, self.data)
             self.mujoco.mj_step(self.model, self.data, nstep=n)  # settle
-            self.mujoco.mj_kinematics(self.model, self.data)  # poses of the final state, for the camera
 
     def close(self) -> None:
         MUJOCO_SCENES.pop(self.name, None)
