@@ -33,8 +33,9 @@ from lerobot_egoavflow.robots.calibration import RigCalibration
 TASK = "spray"
 SEED = 1000  # the object's start, drawn as the env's reset(seed=SEED) draws it
 WIDTH, HEIGHT = 160, 120
-# Median error of the live flow against the object's truth while a point is visible: measured 4.7 mm on this
-# scene and oracle episode (90th percentile 17.5 mm, while the bottle is carried); bound 1 cm, the issue's.
+# Median error of the live flow against the object's truth while a point is visible: 4.7, 4.9 and 6.2 mm
+# in three runs on this scene and oracle episode (the simulator's timing varies the grasp a little);
+# the env's own live perception on the same episode: 7.3 mm. Bound: 1 cm, the issue's.
 FLOW_ERROR_BOUND_M = 0.01
 K = 4  # the bottle's query points (the goal's two lie outside the first frame of the oracle's camera)
 
@@ -190,6 +191,7 @@ def test_live_perception_on_the_rigs_frames_follows_the_objects_truth(simulator,
         step.reset()
         caps = {name: guard.max_step for name, guard in rig.safe.guard.arms.items()}
         errors, agree, held, start_points = [], [], [], None
+        false_seen = lost = 0
         for wx_q, z1_q, closed in plan:
             obs = rig.get_observation()
             truth, seen_truth = (a[:K] for a in scene.query_points_marker(camera))
@@ -202,6 +204,8 @@ def test_live_perception_on_the_rigs_frames_follows_the_objects_truth(simulator,
             both = seen & seen_truth
             errors += np.linalg.norm(flow[both, :3] - truth[both], axis=1).tolist()
             agree += (seen == seen_truth).tolist()
+            false_seen += int(np.sum(seen & ~seen_truth))
+            lost += int(np.sum(~seen & seen_truth))
             held.append(scene.holding)
             rig_session("scene-flow").gripper_closed = closed  # what the joint-target step records
             # The env's targets are speed-clipped from its previous targets; the guards measure the step
@@ -222,7 +226,8 @@ def test_live_perception_on_the_rigs_frames_follows_the_objects_truth(simulator,
     print(
         f"live flow on the rig's task scene: median error {1000 * np.median(errors):.1f} mm over "
         f"{len(errors)} visible points, 90th percentile {1000 * np.percentile(errors, 90):.1f} mm, "
-        f"indicator agreement {np.mean(agree):.3f}; carried {100 * carried:.1f} cm, held {sum(held)} ticks"
+        f"indicator agreement {np.mean(agree):.3f} (seen but hidden {false_seen}, visible but lost "
+        f"{lost}); carried {100 * carried:.1f} cm, held {sum(held)} ticks"
     )
     assert sum(held) >= 5 and carried > 0.1  # the rig's WidowX took the bottle out of the shelf
     assert len(errors) >= K * len(plan) // 2
