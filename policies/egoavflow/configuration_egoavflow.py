@@ -108,6 +108,11 @@ class EgoAVFlowConfig(PreTrainedConfig):
     n_action_steps: int = 12  # H: steps executed from each plan before replanning (paper 12, public code 8)
     drop_n_last_frames: int | None = None  # last frames of each episode never sampled; None: horizon - H
     relative_actions: bool = False  # pi_r / pi_v predict offsets from the current gripper / camera pose
+    # select_action's replanning: None computes each plan when the last one's H steps are spent
+    # (Algorithm 1 as written, deterministic: training, lerobot-eval); k >= 0 computes the next plan in a
+    # background thread from the tick that leaves k steps queued, so no control tick waits for it (a rig,
+    # docs/deploy.md).
+    replan_lead_steps: int | None = None
 
     # Normalisation.
     normalization_mapping: dict[str, NormalizationMode] = field(  # mean-std for state, flow, pose, action
@@ -240,6 +245,14 @@ class EgoAVFlowConfig(PreTrainedConfig):
             errors.append("n_obs_steps and horizon must be positive")
         if not 1 <= self.n_action_steps <= self.horizon:
             errors.append(f"n_action_steps must be in [1, horizon={self.horizon}], got {self.n_action_steps}")
+        if self.replan_lead_steps is not None and not (
+            0 <= self.replan_lead_steps <= self.horizon - self.n_action_steps - 1
+        ):
+            errors.append(
+                f"replan_lead_steps must be None or in [0, horizon - n_action_steps - 1 = "
+                f"{self.horizon - self.n_action_steps - 1}] (the late plan's H steps must lie inside its "
+                f"horizon), got {self.replan_lead_steps}"
+            )
         if self.prediction_type not in ("epsilon", "sample"):
             errors.append(f"prediction_type must be 'epsilon' or 'sample', got {self.prediction_type!r}")
         if self.view_prediction_type not in (None, "epsilon", "sample"):
