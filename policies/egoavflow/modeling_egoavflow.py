@@ -44,6 +44,7 @@ from lerobot_egoavflow.geometry.pose_vector import (
 )
 from lerobot_egoavflow.planning.view_planner import ViewPlanner, ViewScore
 
+from .async_replan import BackgroundReplanner
 from .configuration_egoavflow import EgoAVFlowConfig
 from .diffusion_transformer import ConditionalDiffusion, MemberNet, StackedDiffusionTransformer
 from .flow_model import FlowModel
@@ -257,6 +258,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         # The view search's scene, robot mesh and reward (its reward_builder and sampler replaceable).
         self.planner = ViewPlanner(**self._planner_settings())
         self.last_plan: EgoAVFlowPlan | None = None
+        self.replanner: BackgroundReplanner | None = None  # with config.replan_lead_steps (select_action)
         self.reset()
 
     # ------------------------------------------------------------------ LeRobot interface
@@ -265,6 +267,8 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         """Clear the observation history, the action queue and per-episode scene state."""
+        if self.replanner is not None:
+            self.replanner.reset()  # waits for a background plan in flight, which reads the planner
         self._queues = {key: deque(maxlen=self.config.n_obs_steps) for key in OBSERVATION_KEYS}
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
         self.planner.reset()
@@ -387,6 +391,11 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         until :meth:`reset`.
         """
         batch = self._checked_observation(batch, "select_action", history=False)
+        lead = self.config.replan_lead_steps
+        if lead is not None:  # the next plan in the background (policies/egoavflow/async_replan.py)
+            if self.replanner is None or self.replanner.lead_steps != lead:
+                self.replanner = BackgroundReplanner(self, lead)
+            return self.replanner.select_action(batch, generator)
         self._observe_depth(batch)
         self._queues = populate_queues(
             self._queues, {k: v for k, v in batch.items() if k in OBSERVATION_KEYS}
