@@ -376,20 +376,25 @@ class LiveFlow:
         cfg = self.config
         counts = np.bincount(self.support_owner, minlength=len(self.points))
         h, w = gray.shape
+        owners, corners_uv = [], []
         for i in np.flatnonzero(self.seen & (counts < cfg.max_supports // 2)):
             mask = np.zeros((h, w), dtype=np.uint8)
             cv2.circle(mask, tuple(int(np.rint(c)) for c in self.uv[i]), int(cfg.support_radius_px), 255, -1)
             corners = cv2.goodFeaturesToTrack(gray, cfg.max_supports, 0.01, 3, mask=mask)
             if corners is None:
                 continue
-            uv = corners.reshape(-1, 2).astype(np.float64)
-            z = robust_depth_at(depth[None], uv[None], window=cfg.depth_window)[0]
-            ok = np.isfinite(z)
-            p = transform_points(T_marker_cam, self.camera.unproject(uv[ok], z[ok]))
-            near = np.linalg.norm(p - self._estimate[i], axis=1) <= cfg.support_radius_m
-            keep = self.support_owner != i
-            self.support_uv = np.concatenate([self.support_uv[keep], uv[ok][near]])
-            self.support_p = np.concatenate([self.support_p[keep], p[near]])
-            self.support_owner = np.concatenate(
-                [self.support_owner[keep], np.full(int(near.sum()), i, dtype=np.int64)]
-            )
+            corners_uv.append(corners.reshape(-1, 2).astype(np.float64))
+            owners.append(np.full(len(corners_uv[-1]), i, dtype=np.int64))
+        if not corners_uv:
+            return
+        # One depth read and unprojection for every point's corners.
+        uv, owner = np.concatenate(corners_uv), np.concatenate(owners)
+        z = robust_depth_at(depth[None], uv[None], window=cfg.depth_window)[0]
+        ok = np.isfinite(z)
+        uv, owner = uv[ok], owner[ok]
+        p = transform_points(T_marker_cam, self.camera.unproject(uv, z[ok]))
+        near = np.linalg.norm(p - self._estimate[owner], axis=1) <= cfg.support_radius_m
+        keep = ~np.isin(self.support_owner, np.unique(np.concatenate(owners)))
+        self.support_uv = np.concatenate([self.support_uv[keep], uv[near]])
+        self.support_p = np.concatenate([self.support_p[keep], p[near]])
+        self.support_owner = np.concatenate([self.support_owner[keep], owner[near]])
