@@ -189,6 +189,35 @@ def test_joint_targets_reach_the_planned_poses(tmp_path, caplog):
     assert finish_rig_tick("deploy-test-ik", 0.001, 0.002) is None  # nothing in flight
 
 
+def test_the_replan_log_names_the_swapped_plan_and_its_background_time(tmp_path, caplog):
+    """With background replanning the replan line is logged at the tick the plan came in (not at
+    t mod H = 0) and reads that plan's reward, not the latest one computed."""
+    wx, z1 = get_robot_config("widowx_ai"), Z1_D435
+    session = _session_with_tick("deploy-test-bg", tmp_path, wx.home, z1.home, _nominal_T_flange_cam())
+    session.tick = RigTick(14, time.perf_counter(), wx.home, z1.home, 0.01, 1.0, replan=False)
+    replanner = SimpleNamespace(
+        plan=SimpleNamespace(reward=torch.tensor([0.75])),
+        last={"swapped_tick": 14.0, "started_tick": 7.0, "seconds": 1.23, "late_ticks": 2.0, "waited": 0.0},
+    )
+    newest = SimpleNamespace(reward=torch.tensor([0.1]))
+    session.step.attach_policy(SimpleNamespace(replanner=replanner, last_plan=newest))
+    action = np.concatenate(
+        [
+            gripper_pose10_from_transform(wx.T_marker_base @ RobotKinematics(wx).forward(wx.home)[0], 0.0),
+            camera_pose9_from_transform(z1.T_marker_base @ RobotKinematics(z1).forward(z1.home)[0]),
+        ]
+    )
+    caplog.set_level(logging.INFO, logger="lerobot_egoavflow.policies.egoavflow.processor_egoavflow")
+    EgoAVFlowJointTargetsStep(robot_id="deploy-test-bg")(
+        {TransitionKey.ACTION: torch.as_tensor(action)[None]}
+    )
+    assert session.tick.replan
+    assert (
+        "replan at tick 14: plan visibility reward 0.750" in caplog.text
+        and "computed in 1.23 s in the background from tick 7, 2 tick(s) late" in caplog.text
+    )
+
+
 def test_a_rerun_recording_on_request(tmp_path):
     pytest.importorskip("rerun")
     wx, z1 = get_robot_config("widowx_ai"), Z1_D435
@@ -257,6 +286,23 @@ def test_new_checkpoints_carry_the_rig_steps_and_they_round_trip(tmp_path):
     assert step.integrate_every == 0 and step.robot_id == "lab"
     with pytest.raises(ValueError, match="unknown setting"):
         configure_checkpoint(ckpt, query_pointz=[[1, 2]])
+
+
+def test_egoavflow_deploy_config_sets_the_background_replanning_lead(tmp_path):
+    from lerobot.configs import PreTrainedConfig
+
+    from lerobot_egoavflow.deploy.configure import main
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(FIXTURE, ckpt)
+    main([str(ckpt), "--replan-lead", "2"])
+    assert PreTrainedConfig.from_pretrained(ckpt).replan_lead_steps == 2
+    # The tiny policy's horizon 8 and H = 4 leave room for a lead of 3 at most: refused, file unchanged.
+    with pytest.raises(ValueError, match=r"config.json: field replan_lead_steps = 4 refused"):
+        main([str(ckpt), "--replan-lead", "4"])
+    assert PreTrainedConfig.from_pretrained(ckpt).replan_lead_steps == 2
+    main([str(ckpt), "--replan-lead", "none"])
+    assert PreTrainedConfig.from_pretrained(ckpt).replan_lead_steps is None
 
 
 def test_egoavflow_deploy_takes_lerobot_rollouts_arguments(monkeypatch, capsys):

@@ -289,6 +289,17 @@ def test_arm_mask_matches_the_rendered_arms_and_keeps_them_out_of_the_scene_mesh
     mask = robot_mask(meshes, env.camera, T_marker_cam, depth, dilate_px=0)
     iou = (mask & truth).sum() / (mask | truth).sum()
     assert iou > 0.8, iou
+    # The rig's mask meshes (RigSession): the visuals' convex cover masks what the visuals mask, and
+    # little more.
+    cover = [
+        RobotKinematics(arm.config, mesh="planning").posed_mesh(data.qpos[arm.qpos_adr], arm.T_marker_base)[0]
+        for arm in (env.wx, env.z1)
+    ]
+    cover_mask = robot_mask(cover, env.camera, T_marker_cam, depth, dilate_px=0)
+    cover_iou = (cover_mask & truth).sum() / (cover_mask | truth).sum()
+    print(f"arm mask IoU: visuals {iou:.3f}, their cover {cover_iou:.3f}")
+    assert (mask & cover_mask).sum() >= 0.99 * mask.sum()
+    assert cover_iou > 0.75, cover_iou
     cfg = LiveSceneConfig(integrate_every=1)
     masked, unmasked = LiveSceneMesh(env.camera, cfg), LiveSceneMesh(env.camera, cfg)
     masked.update(depth, T_marker_cam, meshes)

@@ -23,6 +23,7 @@ from lerobot_egoavflow.policies.egoavflow.processor_egoavflow import (
     make_egoavflow_live_steps,
 )
 
+CONFIG = "config.json"
 PREPROCESSOR = "policy_preprocessor.json"
 POSTPROCESSOR = "policy_postprocessor.json"
 PERCEPTION_FIELDS = {f.name for f in dataclasses.fields(EgoAVFlowLivePerceptionStep)}
@@ -78,6 +79,22 @@ def configure_checkpoint(checkpoint: str | Path, **settings: Any) -> dict[str, A
     return dict(perception["config"])
 
 
+def set_replan_lead(checkpoint: str | Path, lead_steps: int | None) -> None:
+    """Set the policy's ``replan_lead_steps`` in the checkpoint's ``config.json`` (None: replan in line,
+    Algorithm 1 as written; k: the next plan in the background from the tick that leaves k steps)."""
+    path = Path(checkpoint) / CONFIG
+    config = _read(path)
+    previous = config.get("replan_lead_steps")
+    config["replan_lead_steps"] = lead_steps
+    _write(path, config)
+    try:
+        PreTrainedConfig.from_pretrained(Path(checkpoint))  # one clear error for a lead the policy refuses
+    except Exception as e:
+        config["replan_lead_steps"] = previous
+        _write(path, config)
+        raise ValueError(f"{path}: field replan_lead_steps = {lead_steps} refused ({e})") from e
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="egoavflow-deploy-config", description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint", type=Path, help="policy folder (pretrained_model) to deploy")
@@ -91,7 +108,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--integrate-every", type=int, help="fuse masked depth every k-th tick (0: never)")
     p.add_argument("--slow-tick-s", type=float, help="warn when a tick takes longer, s (default 0.25)")
     p.add_argument("--rerun", help="write a rerun recording (.rrd) of each run here ('' : none)")
+    p.add_argument(
+        "--replan-lead",
+        help="compute the next plan in the background from the tick that leaves this many steps queued "
+        "(e.g. 4); 'none': replan in line (the policy's replan_lead_steps)",
+    )
     args = p.parse_args(argv)
+    if args.replan_lead is not None:
+        lead = None if args.replan_lead.lower() == "none" else int(args.replan_lead)
+        set_replan_lead(args.checkpoint, lead)
     settings: dict[str, Any] = {}
     if args.robot_id is not None:
         settings["robot_id"] = args.robot_id

@@ -26,6 +26,7 @@ computed in line when they are started (the same schedule without a thread: dete
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from typing import TYPE_CHECKING, Any
@@ -42,6 +43,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 OBSERVATION_KEYS = (STATE, FLOW, CAMERA_POSE)
+SWITCH_INTERVAL_S = 1e-3  # the interpreter's GIL switch interval while plans run in the background
 MAX_HELD_DEPTH_FRAMES = 4  # depth frames held while a plan is in flight (the latest ones)
 
 
@@ -115,6 +117,10 @@ class BackgroundReplanner:
             # would change it under the other thread.
             logger.info("background replanning: torch intra-op threads %d -> 1", torch.get_num_threads())
             torch.set_num_threads(1)
+        if threaded and sys.getswitchinterval() > SWITCH_INTERVAL_S:
+            # The plan's many small torch ops and the control thread's (IK) take turns at the GIL; at
+            # Python's default 5 ms a control-thread op can wait 5 ms for it after each release.
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.reset()
 
     def reset(self) -> None:

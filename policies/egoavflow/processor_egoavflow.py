@@ -156,9 +156,12 @@ RIG_JOINT_FEATURES = (
     *(f"z1.{j}.pos" for j in Z1_JOINTS),
 )
 _WX, _GRIPPER, _Z1 = slice(0, 6), 6, slice(7, 13)
-# The rig's IK per tick: the warm start alone, then one round of random restarts only when it misses
-# (a plan step is close to the measured joints; unreachable goals must not cost the default's rounds).
-DEPLOY_IK = IKConfig(num_retries=4, rounds=1)
+# The rig's IK per tick: the warm start from the joints measured this tick alone, 20 iterations. A plan
+# step lies close to the measured joints, so a reachable goal converges from there in a few iterations;
+# for an unreachable one random restarts only buy a best attempt far from the arm, which the step cap
+# cuts short anyway, while iterating the warm start moves towards the nearest reachable pose
+# (benchmarks/bench_deploy.py times both; each tick solves again from the new joints).
+DEPLOY_IK = IKConfig(num_retries=0, rounds=0, max_iterations=20)
 GRIPPER_COMMAND_INDEX = 9  # p_t's open (0) / closed (1) entry
 
 
@@ -199,6 +202,10 @@ class RigSession:
         self.key = key
         self.widowx = RobotKinematics(get_robot_config(step.widowx_model), ik_config=DEPLOY_IK)
         self.z1 = RobotKinematics(Z1_D435, ik_config=DEPLOY_IK)
+        # The arm mask's meshes: the visuals' conservative convex cover (never smaller than them, a
+        # sixteenth of the vendor STLs' triangles), a third of the Embree cost of the visuals.
+        self.widowx_mask = RobotKinematics(self.widowx.config, mesh="planning")
+        self.z1_mask = RobotKinematics(Z1_D435, mesh="planning")
         path = rig_calibration_path(step.robot_id, step.calibration_path)
         link = Z1_D435.camera_link
         if path.is_file():
@@ -260,8 +267,8 @@ class RigSession:
 
     def arm_meshes(self, q_widowx: np.ndarray, q_z1: np.ndarray) -> list:
         return [
-            self.widowx.posed_mesh(q_widowx[None], self.T_marker_widowx_base)[0],
-            self.z1.posed_mesh(q_z1[None], self.T_marker_z1_base)[0],
+            self.widowx_mask.posed_mesh(q_widowx[None], self.T_marker_widowx_base)[0],
+            self.z1_mask.posed_mesh(q_z1[None], self.T_marker_z1_base)[0],
         ]
 
     def record(self, path: str, **entities: Any) -> None:
@@ -618,6 +625,9 @@ class EgoAVFlowJointTargetsStep(ProcessorStep):
         action19 = action.detach().to(torch.float64).cpu().numpy().reshape(ACTION_DIM)
         targets = self.joint_targets(session, action19, tick)
         tick.ik_s = time.perf_counter() - start
+        replanner = getattr(session.step._policy, "replanner", None)
+        if replanner is not None and replanner.last is not None:  # background replanning: its swaps
+            tick.replan = replanner.last["swapped_tick"] == tick.index
         if tick.replan:
             self._log_replan(session, tick)
         session.plan_visible.append(tick.visible)
@@ -633,19 +643,31 @@ class EgoAVFlowJointTargetsStep(ProcessorStep):
     @staticmethod
     def _log_replan(session: RigSession, tick: RigTick) -> None:
         reward = None
-        plan = getattr(session.step._policy, "last_plan", None)
+        policy = session.step._policy
+        replanner = getattr(policy, "replanner", None)
+        # The plan executed from this tick: the one swapped in (background replanning), else the last made.
+        plan = replanner.plan if replanner is not None else getattr(policy, "last_plan", None)
         if plan is not None and plan.reward is not None:
             reward = float(plan.reward.reshape(-1)[0])
         realised = float(np.mean(session.plan_visible)) if session.plan_visible else float("nan")
+        background = ""
+        if replanner is not None and replanner.last is not None and tick.index > 0:
+            last = replanner.last
+            late = f"{last['late_ticks']:.0f} tick(s) late" if last["late_ticks"] else "on time"
+            background = (
+                f"; computed in {last['seconds']:.2f} s in the background from tick "
+                f"{last['started_tick']:.0f}, {late}"
+            )
         logger.info(
             "%s replan at tick %d: plan visibility reward %s; realised visibility of the previous plan %s "
-            "(%d ticks); now %.2f",
+            "(%d ticks); now %.2f%s",
             session.key,
             tick.index,
             "n/a (attach the policy: egoavflow-deploy)" if reward is None else f"{reward:.3f}",
             "n/a" if not session.plan_visible else f"{realised:.2f}",
             len(session.plan_visible),
             tick.visible,
+            background,
         )
         if session.step.rerun_path and reward is not None:
             import rerun as rr
