@@ -1,36 +1,43 @@
-"""Per-tick cost of a deployed tick (perception, replan, IK, send) against the paper's 4 Hz tick (250 ms).
+"""A deployed tick (perception, replan, IK, send) against the paper's 4 Hz tick (250 ms), with the
+replan in line (``replan_lead_steps=None``, Algorithm 1 as written) and in the background (``k``).
 
 A scripted-oracle episode of the simulation is rendered once per resolution (colour, depth, camera
-pose, both arms' joints); the timed parts then replay it:
+pose, both arms' joints); the timed parts replay it.
 
-* ``flow``: ``LiveFlow.step`` (support corners, template warp, LK, depth, visibility);
-* ``arm mask``: both arms' posed meshes (FK) raycast with Embree into a depth mask;
-* ``tsdf``: one TSDF integration of the masked depth (1 cm voxels, 1 x 1 x 0.6 m box);
-* ``scene / tick``: the TSDF cost amortised over ``integrate_every`` ticks.
+1. Live perception per tick, at 320 x 240 and 640 x 480:
 
-Then the rest of a tick, on the 320 x 240 episode:
+   * ``flow``: ``LiveFlow.step`` (support corners, template warp, LK, depth, visibility);
+   * ``arm mask``: both arms' posed meshes (FK) raycast with Embree into a depth mask, with the meshes
+     the rig steps use (the visuals' convex cover, ``mesh="planning"``) and with the visuals themselves;
+   * ``tsdf``: one TSDF integration of the masked depth (1 cm voxels, 1 x 1 x 0.6 m box);
+   * ``scene / tick``: mask and TSDF amortised over ``integrate_every`` ticks.
 
-* ``replan``: ``EgoAVFlowPolicy.predict_action_chunk`` (pi_r, f, pi_v with SVDD; untrained weights on a
-  synthetic dataset's statistics, the cost does not depend on them) at the ``small`` then the
-  ``default`` preset (fewer repeats); it runs on one tick in ``n_action_steps`` (12), so both the
-  replanning tick and the amortised share are printed;
-* ``ik``: both arms' damped least-squares IK (``ArmIK.solve``) to the recorded poses, warm-started
-  from the previous tick's joints;
-* ``send``: ``WidowXAI.send_action`` (read, guards, ``set_all_positions``) through the vendor's
-  ``trossen_arm`` driver against ``trossen_arm_sim`` on 127.0.0.1 (the real wire protocol), where the
-  simulator starts; otherwise the driver's dry run (read and guards only), said in the output. The
-  Z1's command through its MuJoCo backend is not timed.
+2. Both arms' IK per tick (``RobotKinematics.inverse`` to the recorded poses, warm-started from the
+   previous tick's joints; then to the same poses turned upside down, which neither arm reaches), with
+   the rig steps' ``DEPLOY_IK`` and with one round of 4 random restarts added, with the position error.
 
-Each figure is printed with its ratio to the 250 ms tick budget and, for 640 x 480, to 320 x 240
-measured in the same run.
+3. ``send``: ``WidowXAI.send_action`` (read, guards, ``set_all_positions``) through the vendor's
+   ``trossen_arm`` driver against ``trossen_arm_sim`` on 127.0.0.1 (the real wire protocol), where the
+   simulator starts. The Z1's command through its MuJoCo backend is not timed.
 
-Run: ``python benchmarks/bench_deploy.py [--ticks 12] [--integrate-every 4] [--threads 2]``.
+4. The control loop at 4 Hz for each preset: every tick runs perception on the next recorded frame
+   (the mask and TSDF on every ``integrate_every``-th tick), ``EgoAVFlowPolicy.select_action`` (untrained
+   weights on a synthetic dataset's statistics; the cost does not depend on them; a table scene mesh),
+   both arms' IK, then sleeps to the next 250 ms boundary; ``send`` is added from 3. Per part p50 / p95
+   over the ticks after the first (which makes the episode's first plan in line), the replan's blocking
+   part (``select_action``) and background part (each plan's computing time), whether 4 Hz holds (p95
+   of the tick under 250 ms) and the ratios of the background loop to the in-line loop of the same run.
+   The default preset's replan (tens of seconds on a CPU) is timed once instead of looped; its schedule
+   is worked out from that time.
+
+Run: ``python benchmarks/bench_deploy.py [--ticks 12] [--loop-ticks 48] [--lead 4] [--threads 1]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import shutil
 import socket
 import subprocess
@@ -46,12 +53,13 @@ from lerobot_egoavflow.geometry.se3 import transform_points
 from lerobot_egoavflow.perception.live_flow import LiveFlow
 from lerobot_egoavflow.perception.live_scene import LiveSceneConfig, robot_mask
 from lerobot_egoavflow.planning.scene_reconstruction import TSDFVolume
-from lerobot_egoavflow.robots.kinematics import RobotKinematics
+from lerobot_egoavflow.robots.kinematics import IKConfig, RobotKinematics
 from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
 from lerobot_egoavflow.sim.oracle import ScriptedOracle
 from lerobot_egoavflow.sim.scene import T_MARKER_WORLD
 
 TICK_S = 0.25  # the paper's 4 Hz control
+PREVIOUS_IK = IKConfig(num_retries=4, rounds=1)  # DEPLOY_IK plus one round of random restarts
 
 
 def record(size: tuple[int, int], ticks: int) -> tuple[EgoAVFlowEnv, list[dict]]:
@@ -76,98 +84,95 @@ def record(size: tuple[int, int], ticks: int) -> tuple[EgoAVFlowEnv, list[dict]]
     return env, frames
 
 
+class Perception:
+    """The rig's perception of one recorded episode: the flow every tick, the arm mask and TSDF on every
+    ``integrate_every``-th tick (the rig steps' meshes)."""
+
+    def __init__(self, env: EgoAVFlowEnv, integrate_every: int, mesh: str = "planning"):
+        self.env = env
+        points = transform_points(T_MARKER_WORLD, env.task_spec.points_world(env._T_obj_start))
+        self.flow = LiveFlow(env.camera, points)
+        self.arms = [(arm, RobotKinematics(arm.config, mesh=mesh)) for arm in (env.wx, env.z1)]
+        self.cfg = LiveSceneConfig(integrate_every=integrate_every)
+        self.volume = TSDFVolume(
+            self.cfg.voxel_size_m, bounds_min=self.cfg.bounds_min, bounds_max=self.cfg.bounds_max
+        )
+
+    def flow_step(self, f: dict) -> None:
+        self.flow.step(f["rgb"], f["depth"], f["T_marker_cam"])
+
+    def mask(self, f: dict) -> np.ndarray:
+        meshes = [kin.posed_mesh(f["q"][arm.prefix], arm.T_marker_base)[0] for arm, kin in self.arms]
+        cfg = self.cfg
+        return robot_mask(
+            meshes, self.env.camera, f["T_marker_cam"], f["depth"], cfg.mask_margin_m, cfg.mask_dilate_px
+        )
+
+    def fuse(self, f: dict, mask: np.ndarray) -> None:
+        self.volume.integrate(np.where(mask, 0.0, f["depth"]), self.env.camera, f["T_marker_cam"])
+
+
 def time_resolution(size: tuple[int, int], ticks: int, integrate_every: int) -> dict[str, float]:
     env, frames = record(size, ticks)
-    points = transform_points(T_MARKER_WORLD, env.task_spec.points_world(env._T_obj_start))
-    flow = LiveFlow(env.camera, points)
-    arms = [(arm, RobotKinematics(arm.config)) for arm in (env.wx, env.z1)]
-    cfg = LiveSceneConfig(integrate_every=integrate_every)
-    volume = TSDFVolume(cfg.voxel_size_m, bounds_min=cfg.bounds_min, bounds_max=cfg.bounds_max)
-    t_flow, t_mask, t_tsdf = [], [], []
+    perception = Perception(env, integrate_every)
+    visual = Perception(env, integrate_every, mesh="visual")
+    t_flow, t_mask, t_visual, t_tsdf = [], [], [], []
     for f in frames:
         t0 = time.perf_counter()
-        flow.step(f["rgb"], f["depth"], f["T_marker_cam"])
+        perception.flow_step(f)
         t1 = time.perf_counter()
-        meshes = [kin.posed_mesh(f["q"][arm.prefix], arm.T_marker_base)[0] for arm, kin in arms]
-        mask = robot_mask(
-            meshes, env.camera, f["T_marker_cam"], f["depth"], cfg.mask_margin_m, cfg.mask_dilate_px
-        )
+        mask = perception.mask(f)
         t2 = time.perf_counter()
-        volume.integrate(np.where(mask, 0.0, f["depth"]), env.camera, f["T_marker_cam"])
+        perception.fuse(f, mask)
         t3 = time.perf_counter()
+        visual.mask(f)
+        t4 = time.perf_counter()
         t_flow.append(t1 - t0)
         t_mask.append(t2 - t1)
         t_tsdf.append(t3 - t2)
+        t_visual.append(t4 - t3)
     # The first tick only starts the tracker; report medians over the rest.
     out = {
         "flow": float(np.median(t_flow[1:])),
         "arm mask": float(np.median(t_mask[1:])),
+        "arm mask (visuals)": float(np.median(t_visual[1:])),
         "tsdf": float(np.median(t_tsdf[1:])),
     }
     out["scene / tick"] = (out["arm mask"] + out["tsdf"]) / integrate_every
     out["perception / tick"] = out["flow"] + out["scene / tick"]
+    out["mask tick"] = out["flow"] + out["arm mask"] + out["tsdf"]
+    out["mask tick (visuals)"] = out["flow"] + out["arm mask (visuals)"] + out["tsdf"]
     return out
 
 
-def time_replan(presets: list[str], repeats: dict[str, int], threads: int) -> dict[str, float]:
-    """Median ``predict_action_chunk`` time per preset (batch 1, SVDD view sampling, a table scene)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from bench_reward import table_scene
-    from lerobot.datasets import factory
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
-    from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
-    from policy_dataset import make_policy_dataset
-
-    from lerobot_egoavflow.features import CAMERA_POSE, FLOW, STATE
-
-    logging.disable(logging.WARNING)
-    repo_id = "egoavflow/bench_deploy"
-    tmp = Path(tempfile.mkdtemp(prefix="bench_deploy_"))
-    out = {}
-    try:
-        make_policy_dataset(tmp / "ds", n_episodes=2, n_frames=48, repo_id=repo_id)
-        meta = LeRobotDataset(repo_id, root=tmp / "ds").meta
-        base = EgoAVFlowConfig(preset="small", device="cpu")
-        dataset = LeRobotDataset(
-            repo_id, root=tmp / "ds", delta_timestamps=factory.resolve_delta_timestamps(base, meta)
-        )
-        preprocessor, _ = make_pre_post_processors(base, dataset_stats=meta.stats)
-        sample = torch.utils.data.default_collate([dataset[0]])
-        batch = preprocessor({k: sample[k] for k in (STATE, FLOW, CAMERA_POSE)})
-        scene = table_scene()
-        for preset in presets:  # small first: default may be slow
-            policy = make_policy(EgoAVFlowConfig(preset=preset, device="cpu"), ds_meta=meta).eval()
-            policy.set_scene_mesh(scene)
-            times = []
-            for i in range(repeats[preset] + 1):
-                t0 = time.perf_counter()
-                policy.predict_action_chunk(dict(batch), generator=torch.Generator().manual_seed(i))
-                times.append(time.perf_counter() - t0)
-            out[preset] = float(np.median(times[1:]))  # the first call warms up
-            out[f"{preset} H"] = int(policy.config.n_action_steps)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+def ik_goals(env: EgoAVFlowEnv, frames: list[dict]) -> list[tuple[RobotKinematics, list[np.ndarray]]]:
+    """Per arm: T_base_tool of the recorded joints at every tick."""
+    out = []
+    for arm in (env.wx, env.z1):
+        kin = RobotKinematics(arm.config)
+        out.append((arm, [kin.forward(f["q"][arm.prefix])[0] for f in frames]))
     return out
 
 
-def time_ik(env: EgoAVFlowEnv, frames: list[dict]) -> float:
-    """Median time of both arms' IK per tick, to the poses of the recorded joints (FK)."""
-    arms = [
-        (env.wx, env.wx_ik, RobotKinematics(env.wx.config)),
-        (env.z1, env.z1_ik, RobotKinematics(env.z1.config)),
-    ]
-    targets = [
-        [kin.forward(f["q"][arm.prefix])[0] for f in frames] for arm, _, kin in arms
-    ]  # T_base_tool per tick
-    times = []
+def time_ik(env: EgoAVFlowEnv, frames: list[dict], config: IKConfig, flip: bool) -> tuple[float, float]:
+    """Median time of both arms' IK per tick and median position error (m), warm-started from the
+    previous tick's joints; ``flip``: the goals turned upside down (unreachable)."""
+    times, errors = [], []
+    solvers = []
+    for arm, goals in ik_goals(env, frames):
+        kin = RobotKinematics(arm.config, ik_config=config)
+        home = arm.config.home
+        kin.inverse(kin.forward(home), home[None])  # the solver's first call builds it
+        solvers.append((arm, kin, goals))
+    flip_T = np.diag([1.0, -1.0, -1.0, 1.0])
     for t in range(1, len(frames)):
         t0 = time.perf_counter()
-        for (arm, ik, _), T in zip(arms, targets, strict=True):
-            ik.solve(T[t], frames[t - 1]["q"][arm.prefix])
+        for arm, kin, goals in solvers:
+            goal = goals[t] @ flip_T if flip else goals[t]
+            result = kin.inverse(goal[None], frames[t - 1]["q"][arm.prefix][None])
+            errors.append(float(result.position_error[0]))
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return float(np.median(times)), float(np.median(errors))
 
 
 def _port_open(port: int) -> bool:
@@ -178,8 +183,8 @@ def _port_open(port: int) -> bool:
         return False
 
 
-def time_send(frames: list[dict], wx_prefix: str, repeats: int) -> tuple[float, str]:
-    """Median ``WidowXAI.send_action`` time and what it talked to (the simulator, or a dry run)."""
+def time_send(repeats: int) -> tuple[float, str]:
+    """Median ``WidowXAI.send_action`` time and what it talked to (NaN when no simulator started)."""
     from lerobot_egoavflow.hardware.widowx_ai import ARM_JOINTS, WidowXAI, WidowXAIConfig
 
     proc = None
@@ -199,7 +204,7 @@ def time_send(frames: list[dict], wx_prefix: str, repeats: int) -> tuple[float, 
         robot = WidowXAI(WidowXAIConfig(ip_address="127.0.0.1", calibration_dir=tmp, timeout_s=2.0))
         try:
             robot.connect()
-        except Exception as err:  # no simulator: the driver cannot be timed, a dry run stands in
+        except Exception as err:  # no simulator: the driver cannot be timed
             return float("nan"), f"not timed ({err})"
         q0 = np.asarray(robot._read()[: len(ARM_JOINTS)])
         times = []
@@ -225,48 +230,229 @@ def time_send(frames: list[dict], wx_prefix: str, repeats: int) -> tuple[float, 
                 proc.kill()
 
 
+class PolicySetup:
+    """Policies of each preset on a synthetic dataset's statistics and one normalised observation."""
+
+    def __init__(self) -> None:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+        from bench_reward import table_scene
+        from lerobot.datasets import factory
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from lerobot.policies.factory import make_pre_post_processors
+        from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+        from policy_dataset import make_policy_dataset
+
+        from lerobot_egoavflow.features import CAMERA_POSE, FLOW, STATE
+
+        repo_id = "egoavflow/bench_deploy"
+        self.tmp = Path(tempfile.mkdtemp(prefix="bench_deploy_"))
+        make_policy_dataset(self.tmp / "ds", n_episodes=2, n_frames=48, repo_id=repo_id)
+        self.meta = LeRobotDataset(repo_id, root=self.tmp / "ds").meta
+        base = EgoAVFlowConfig(preset="small", device="cpu")
+        dataset = LeRobotDataset(
+            repo_id, root=self.tmp / "ds", delta_timestamps=factory.resolve_delta_timestamps(base, self.meta)
+        )
+        preprocessor, _ = make_pre_post_processors(base, dataset_stats=self.meta.stats)
+        sample = torch.utils.data.default_collate([dataset[0]])
+        self.history = preprocessor({k: sample[k] for k in (STATE, FLOW, CAMERA_POSE)})
+        h = base.n_obs_steps
+        self.step = {k: self.history[k][:, h - 1] for k in (STATE, FLOW, CAMERA_POSE)}
+        self.scene = table_scene()
+
+    def policy(self, preset: str, lead: int | None):
+        from lerobot.policies.factory import make_policy
+        from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+
+        torch.manual_seed(0)
+        config = EgoAVFlowConfig(preset=preset, device="cpu", replan_lead_steps=lead)
+        policy = make_policy(config, ds_meta=self.meta).eval()
+        policy.set_scene_mesh(self.scene)
+        return policy
+
+    def close(self) -> None:
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def control_loop(
+    setup: PolicySetup,
+    preset: str,
+    lead: int | None,
+    env: EgoAVFlowEnv,
+    frames: list[dict],
+    ticks: int,
+    integrate_every: int,
+) -> dict[str, np.ndarray | list[float]]:
+    """``ticks`` ticks paced at 4 Hz: per tick the seconds of perception, select_action (the replan's
+    blocking part) and IK; each background plan's computing time."""
+    policy = setup.policy(preset, lead)
+    perception = Perception(env, integrate_every)
+    arms = [
+        (arm, RobotKinematics(arm.config, ik_config=_deploy_ik()), goals)
+        for arm, goals in ik_goals(env, frames)
+    ]
+    for _, kin, goals in arms:
+        kin.inverse(goals[0][None], np.asarray(kin.config.home)[None])
+    policy.reset()
+    parts = {"perception": [], "replan (blocking)": [], "ik": []}
+    next_tick = time.perf_counter()
+    with torch.inference_mode():  # as LeRobot's inference engine calls select_action
+        for t in range(ticks):
+            f = frames[t % len(frames)]
+            t0 = time.perf_counter()
+            perception.flow_step(f)
+            if t % integrate_every == integrate_every // 2:
+                perception.fuse(f, perception.mask(f))
+            t1 = time.perf_counter()
+            policy.select_action(dict(setup.step))
+            t2 = time.perf_counter()
+            for arm, kin, goals in arms:
+                kin.inverse(goals[t % len(goals)][None], frames[(t - 1) % len(frames)]["q"][arm.prefix][None])
+            t3 = time.perf_counter()
+            parts["perception"].append(t1 - t0)
+            parts["replan (blocking)"].append(t2 - t1)
+            parts["ik"].append(t3 - t2)
+            next_tick += TICK_S
+            time.sleep(max(0.0, next_tick - time.perf_counter()))
+            next_tick = max(next_tick, time.perf_counter())
+    out: dict[str, np.ndarray | list[float]] = {k: np.asarray(v[1:]) for k, v in parts.items()}
+    if policy.replanner is not None:
+        replanner = policy.replanner
+        if replanner.job is not None:
+            replanner.job.wait()
+        out["background"] = [h["seconds"] for h in replanner.history[1:]]
+        out["late"] = [h["late_ticks"] for h in replanner.history[1:]]
+        out["waited"] = [h["waited"] for h in replanner.history[1:]]
+        policy.reset()
+    return out
+
+
+def _deploy_ik() -> IKConfig:
+    from lerobot_egoavflow.policies.egoavflow.processor_egoavflow import DEPLOY_IK
+
+    return DEPLOY_IK
+
+
+def time_replan(setup: PolicySetup, preset: str, repeats: int, warm_up: bool) -> float:
+    """Median ``predict_action_chunk`` time (batch 1, SVDD view sampling, a table scene)."""
+    policy = setup.policy(preset, None)
+    times = []
+    for i in range(repeats + int(warm_up)):
+        t0 = time.perf_counter()
+        policy.predict_action_chunk(dict(setup.history), generator=torch.Generator().manual_seed(i))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[int(warm_up) :]))
+
+
+def _p(values, q: float) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--ticks", type=int, default=12, help="ticks of the scripted episode to replay")
     parser.add_argument("--integrate-every", type=int, default=4, help="TSDF fusion every k-th tick")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (FK, the policy)")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--presets", nargs="+", default=["small", "default"], help="policy presets, in order")
-    parser.add_argument("--replans", type=int, default=5, help="timed replans of the small preset ...")
-    parser.add_argument("--default-replans", type=int, default=2, help="... and of the default preset")
+    parser.add_argument("--loop-ticks", type=int, default=48, help="ticks of the 4 Hz loop per mode (small)")
+    parser.add_argument("--lead", type=int, default=4, help="replan_lead_steps of the background loop")
+    parser.add_argument("--default-replans", type=int, default=1, help="timed replans of the default preset")
+    parser.add_argument("--large", action="store_true", help="also time perception at 640 x 480")
     parser.add_argument("--sends", type=int, default=20, help="timed WidowX AI commands")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    results = {
-        size: time_resolution(size, args.ticks, args.integrate_every) for size in ((240, 320), (480, 640))
-    }
-    small, large = results[(240, 320)], results[(480, 640)]
-    print(f"live perception per tick, median of {args.ticks - 1} ticks (tick budget {TICK_S * 1e3:.0f} ms)")
-    print(f"{'part':<18} {'320x240 ms':>11} {'/tick':>6} {'640x480 ms':>11} {'/tick':>6} {'640/320':>8}")
+    logging.disable(logging.WARNING)
+
+    sizes = [(240, 320)] + ([(480, 640)] if args.large else [])
+    results = {size: time_resolution(size, args.ticks, args.integrate_every) for size in sizes}
+    small = results[(240, 320)]
+    print(f"1. live perception, median of {args.ticks - 1} ticks (tick budget {TICK_S * 1e3:.0f} ms)")
+    header = f"{'part':<22} {'320x240 ms':>11} {'/tick':>6}"
+    if args.large:
+        header += f" {'640x480 ms':>11} {'/tick':>6} {'640/320':>8}"
+    print(header)
     for part in small:
-        a, b = small[part], large[part]
-        print(f"{part:<18} {a * 1e3:11.1f} {a / TICK_S:6.2f} {b * 1e3:11.1f} {b / TICK_S:6.2f} {b / a:8.2f}")
+        a = small[part]
+        line = f"{part:<22} {a * 1e3:11.1f} {a / TICK_S:6.2f}"
+        if args.large:
+            b = results[(480, 640)][part]
+            line += f" {b * 1e3:11.1f} {b / TICK_S:6.2f} {b / a:8.2f}"
+        print(line)
+    print(
+        f"   arm mask: cover / visuals {small['arm mask'] / small['arm mask (visuals)']:.2f}; "
+        f"mask tick {small['mask tick'] / small['mask tick (visuals)']:.2f}"
+    )
 
     env, frames = record((240, 320), args.ticks)
-    ik = time_ik(env, frames)
-    send, where = time_send(frames, env.wx.prefix, args.sends)
-    repeats = {p: (args.replans if p == "small" else args.default_replans) for p in args.presets}
-    replan = time_replan(args.presets, repeats, args.threads)
-    perception = small["perception / tick"]
-    print(f"\na tick at 320 x 240, {args.threads} torch thread(s); send: {where}")
-    print(f"{'part':<34} {'ms':>9} {'/tick':>6}")
-    rows = [("perception", perception), ("ik (both arms)", ik), ("send (WidowX AI)", send)]
-    for name, t in rows:
-        print(f"{name:<34} {t * 1e3:9.1f} {t / TICK_S:6.2f}")
-    fixed = perception + ik + (0.0 if np.isnan(send) else send)
-    for preset in args.presets:
-        t, h = replan[preset], replan[f"{preset} H"]
-        print(f"{'replan ' + preset + ' (replanning tick)':<34} {t * 1e3:9.1f} {t / TICK_S:6.2f}")
-        print(f"{'replan ' + preset + f' (amortised, H={h})':<34} {t / h * 1e3:9.1f} {t / h / TICK_S:6.2f}")
-        worst = fixed + t
-        print(
-            f"{'tick total ' + preset + ' (replanning tick)':<34} {worst * 1e3:9.1f} {worst / TICK_S:6.2f}"
-            f"  {'holds' if worst <= TICK_S else 'overruns'} 4 Hz"
-        )
+    print("\n2. IK, both arms per tick (median), warm start from the previous tick's joints")
+    print(f"{'goals':<12} {'config':<26} {'ms':>7} {'pos err mm':>11}")
+    ik = {}
+    for flip in (False, True):
+        for name, config in (("DEPLOY_IK", _deploy_ik()), ("+ 1 restart round (4)", PREVIOUS_IK)):
+            ik[(flip, name)] = time_ik(env, frames, config, flip)
+            t, err = ik[(flip, name)]
+            print(f"{'unreachable' if flip else 'reachable':<12} {name:<26} {t * 1e3:7.1f} {err * 1e3:11.2f}")
+        a, b = ik[(flip, "DEPLOY_IK")][0], ik[(flip, "+ 1 restart round (4)")][0]
+        print(f"{'':<12} {'ratio DEPLOY_IK / previous':<26} {a / b:7.2f}")
+
+    send, where = time_send(args.sends)
+    print(f"\n3. send (WidowX AI): {send * 1e3:.1f} ms median, {where}")
+    send = 0.0 if math.isnan(send) else send
+
+    setup = PolicySetup()
+    try:
+        for preset in args.presets:
+            if preset != "small":
+                t = time_replan(setup, preset, args.default_replans, warm_up=False)
+                fixed = small["perception / tick"] + ik[(False, "DEPLOY_IK")][0] + send
+                # A plan started with `lead` steps left is due lead + 1 ticks later; the previous plan's
+                # T - H further steps run before a tick must wait for it.
+                cover = args.lead + 1 + 24 - 12
+                wait = max(0.0, t - cover * TICK_S)
+                print(f"\n4. {preset}: one replan {t:.1f} s ({t / TICK_S:.0f} ticks)")
+                print(f"   in line: the replanning tick takes {t + fixed:.1f} s, every {12} ticks")
+                print(
+                    f"   background (lead {args.lead}): the previous plan covers {cover} ticks "
+                    f"({cover * TICK_S:.2f} s), then a tick waits {wait:.1f} s per plan: "
+                    f"4 Hz {'holds' if wait == 0 else 'fails'}"
+                )
+                continue
+            loops = {
+                mode: control_loop(setup, preset, lead, env, frames, args.loop_ticks, args.integrate_every)
+                for mode, lead in (("in line", None), ("background", args.lead))
+            }
+            print(
+                f"\n4. {preset}: the 4 Hz loop, {args.loop_ticks - 1} ticks per mode, {args.threads} torch "
+                f"thread(s), lead {args.lead}; send {send * 1e3:.1f} ms added (ms; p50 / p95)"
+            )
+            print(f"{'part':<20} {'in line':>15} {'background':>15} {'ratio p50':>10} {'ratio p95':>10}")
+            totals = {}
+            for mode, r in loops.items():
+                totals[mode] = r["perception"] + r["replan (blocking)"] + r["ik"] + send
+            rows = [(k, {m: loops[m][k] for m in loops}) for k in ("perception", "replan (blocking)", "ik")]
+            rows.append(("tick total", totals))
+            for name, values in rows:
+                a, b = values["in line"], values["background"]
+                print(
+                    f"{name:<20} {_p(a, 50) * 1e3:7.1f} {_p(a, 95) * 1e3:7.1f} "
+                    f"{_p(b, 50) * 1e3:7.1f} {_p(b, 95) * 1e3:7.1f} "
+                    f"{_p(b, 50) / _p(a, 50):10.2f} {_p(b, 95) / _p(a, 95):10.2f}"
+                )
+            bg = loops["background"]
+            print(
+                f"{'replan (background)':<20} {'':>15} {_p(bg['background'], 50) * 1e3:7.1f} "
+                f"{_p(bg['background'], 95) * 1e3:7.1f}   (per plan; {len(bg['background'])} plans, "
+                f"{int(sum(x > 0 for x in bg['late']))} late, {int(sum(bg['waited']))} waited)"
+            )
+            for mode, total in totals.items():
+                worst = float(np.max(total))
+                print(
+                    f"   {mode}: p95 {_p(total, 95) * 1e3:.0f} ms, max {worst * 1e3:.0f} ms: 4 Hz "
+                    f"{'holds' if _p(total, 95) <= TICK_S else 'fails'}"
+                    f" ({int(np.sum(total > TICK_S))} of {len(total)} ticks over {TICK_S * 1e3:.0f} ms)"
+                )
+    finally:
+        setup.close()
 
 
 if __name__ == "__main__":
