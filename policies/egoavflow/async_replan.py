@@ -29,16 +29,14 @@ import logging
 import sys
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from torch import Tensor
 
 from lerobot_egoavflow.features import CAMERA_POSE, DEPTH, FLOW, STATE
-
-if TYPE_CHECKING:
-    from .modeling_egoavflow import EgoAVFlowPolicy
 
 logger = logging.getLogger(__name__)
 
@@ -52,7 +50,7 @@ class PlanJob:
 
     def __init__(
         self,
-        policy: EgoAVFlowPolicy,
+        policy: PreTrainedPolicy,
         history: dict[str, Tensor],
         tick: int,
         generator: torch.Generator,
@@ -107,7 +105,7 @@ class BackgroundReplanner:
     """The action queue of :meth:`EgoAVFlowPolicy.select_action` with background replanning (see the
     module docstring); ``lead_steps`` is ``config.replan_lead_steps``."""
 
-    def __init__(self, policy: EgoAVFlowPolicy, lead_steps: int, threaded: bool = True):
+    def __init__(self, policy: PreTrainedPolicy, lead_steps: int, threaded: bool = True):
         self.policy = policy
         self.lead_steps = int(lead_steps)
         self.threaded = threaded

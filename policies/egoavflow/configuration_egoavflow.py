@@ -112,7 +112,7 @@ class EgoAVFlowConfig(PreTrainedConfig):
     # (Algorithm 1 as written, deterministic: training, lerobot-eval); k >= 0 computes the next plan in a
     # background thread from the tick that leaves k steps queued, so no control tick waits for it (a rig,
     # docs/deploy.md).
-    replan_lead_steps: int | None = None
+    replan_lead_steps: int | None = None  # None: replan in line; k: in the background, k steps ahead
 
     # Normalisation.
     normalization_mapping: dict[str, NormalizationMode] = field(  # mean-std for state, flow, pose, action
