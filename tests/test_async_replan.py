@@ -192,3 +192,48 @@ def test_the_lead_must_leave_room_for_a_late_plan():
     EgoAVFlowConfig(preset="small", replan_lead_steps=11)
     with pytest.raises(ValueError, match=r"replan_lead_steps must be None or in \[0, .* = 11\]"):
         EgoAVFlowConfig(preset="small", replan_lead_steps=12)
+
+
+def test_lerobots_inference_engine_runs_and_resets_the_background_plans():
+    """LeRobot's sync inference engine (what lerobot-rollout drives) over two episodes: with plans in
+    line (threaded=False) the second episode's actions after the engine's reset equal a fresh policy's
+    on the same observations and seed; with the thread, every tick gets a finite action, each
+    episode's plans count from its own first tick, and a plan from the thread comes in."""
+    from checkpoint_fixture import load, observations
+    from lerobot.rollout.inference.sync import SyncInferenceEngine
+
+    def engine_for(threaded: bool):
+        policy, pre, post = load()
+        policy.config.view_sampling = "prior"
+        lead = policy.config.horizon - policy.config.n_action_steps - 1
+        policy.config.replan_lead_steps = lead
+        if not threaded:
+            policy.replanner = BackgroundReplanner(policy, lead, threaded=False)
+        names = [f"a{i}" for i in range(19)]
+        engine = SyncInferenceEngine(policy, pre, post, {ACTION: {"names": names}}, names, "", "cpu", "")
+        return policy, engine
+
+    frames = [{k: v[0].numpy() for k, v in o.items()} for o in observations(14, batch_size=1)]
+
+    def episode(engine, part) -> list[torch.Tensor]:
+        engine.reset()
+        torch.manual_seed(7)
+        return [engine.get_action(dict(f)) for f in part]
+
+    _, engine = engine_for(threaded=False)
+    episode(engine, frames[:7])
+    second = episode(engine, frames[3:])
+    _, fresh = engine_for(threaded=False)
+    for a, b in zip(second, episode(fresh, frames[3:]), strict=True):
+        torch.testing.assert_close(a, b)
+
+    policy, engine = engine_for(threaded=True)
+    for part in (frames[:7], frames[3:]):
+        actions = episode(engine, part)
+        assert all(a.shape == (19,) and torch.isfinite(a).all() for a in actions)
+        assert policy.replanner.history[0]["started_tick"] == 0
+        if policy.replanner.job is not None:  # a plan in flight comes in on the next tick once done
+            policy.replanner.job.wait()
+            engine.get_action(dict(part[-1]))
+        assert len(policy.replanner.history) >= 2  # the first plan and one from the thread
+    assert torch.get_num_threads() == 1
