@@ -157,10 +157,10 @@ RIG_JOINT_FEATURES = (
 )
 _WX, _GRIPPER, _Z1 = slice(0, 6), 6, slice(7, 13)
 # The rig's IK per tick: the warm start from the joints measured this tick alone, 20 iterations. A plan
-# step lies close to the measured joints, so a reachable goal converges from there in a few iterations;
-# for an unreachable one random restarts only buy a best attempt far from the arm, which the step cap
-# cuts short anyway, while iterating the warm start moves towards the nearest reachable pose
-# (benchmarks/bench_deploy.py times both; each tick solves again from the new joints).
+# step lies close to the measured joints, so a reachable goal converges from there in a few iterations.
+# For an unreachable goal random restarts find a nearer best attempt, often on another branch far from
+# the arm, which the step cap cuts short anyway; the warm start's stays on the arm's branch and the next
+# tick solves again from where the arm got to (benchmarks/bench_deploy.py times both).
 DEPLOY_IK = IKConfig(num_retries=0, rounds=0, max_iterations=20)
 GRIPPER_COMMAND_INDEX = 9  # p_t's open (0) / closed (1) entry
 
