@@ -26,11 +26,13 @@ pose, both arms' joints); the timed parts replay it.
    both arms' IK, then sleeps to the next 250 ms boundary; ``send`` is added from 3. Per part p50 / p95
    over the ticks after the first (which makes the episode's first plan in line), the replan's blocking
    part (``select_action``) and background part (each plan's computing time), whether 4 Hz holds (p95
-   of the tick under 250 ms) and the ratios of the background loop to the in-line loop of the same run.
+   of the tick under 250 ms) and the ratios of the background loops to the in-line loop of the same run.
+   The background loop runs with the plan thread at the control thread's priority (``nice 0``) and at
+   ``--nice`` above it (the replanner's default, 10).
    The default preset's replan (tens of seconds on a CPU) is timed once instead of looped; its schedule
    is worked out from that time.
 
-Run: ``python benchmarks/bench_deploy.py [--ticks 12] [--loop-ticks 48] [--lead 4] [--threads 1]``.
+Run: ``python benchmarks/bench_deploy.py [--ticks 12] [--loop-ticks 96] [--lead 4] [--nice 10] [--large]``.
 """
 
 from __future__ import annotations
@@ -282,10 +284,15 @@ def control_loop(
     frames: list[dict],
     ticks: int,
     integrate_every: int,
+    nice: int = 0,
 ) -> dict[str, np.ndarray | list[float]]:
     """``ticks`` ticks paced at 4 Hz: per tick the seconds of perception, select_action (the replan's
     blocking part) and IK; each background plan's computing time."""
     policy = setup.policy(preset, lead)
+    if lead is not None:
+        from lerobot_egoavflow.policies.egoavflow.async_replan import BackgroundReplanner
+
+        policy.replanner = BackgroundReplanner(policy, lead, nice=nice)
     perception = Perception(env, integrate_every)
     arms = [
         (arm, RobotKinematics(arm.config, ik_config=_deploy_ik()), goals)
@@ -356,6 +363,9 @@ def main() -> None:
     parser.add_argument("--presets", nargs="+", default=["small", "default"], help="policy presets, in order")
     parser.add_argument("--loop-ticks", type=int, default=48, help="ticks of the 4 Hz loop per mode (small)")
     parser.add_argument("--lead", type=int, default=4, help="replan_lead_steps of the background loop")
+    parser.add_argument(
+        "--nice", type=int, default=10, help="also loop with the plan thread this much nicer (0: not)"
+    )
     parser.add_argument("--default-replans", type=int, default=1, help="timed replans of the default preset")
     parser.add_argument("--large", action="store_true", help="also time perception at 640 x 480")
     parser.add_argument("--sends", type=int, default=20, help="timed WidowX AI commands")
@@ -417,33 +427,47 @@ def main() -> None:
                     f"4 Hz {'holds' if wait == 0 else 'fails'}"
                 )
                 continue
+            modes = [("in line", None, 0), ("bg, nice 0", args.lead, 0)]
+            if args.nice:
+                modes.append((f"bg, nice +{args.nice}", args.lead, args.nice))
             loops = {
-                mode: control_loop(setup, preset, lead, env, frames, args.loop_ticks, args.integrate_every)
-                for mode, lead in (("in line", None), ("background", args.lead))
+                mode: control_loop(
+                    setup, preset, lead, env, frames, args.loop_ticks, args.integrate_every, nice
+                )
+                for mode, lead, nice in modes
             }
             print(
                 f"\n4. {preset}: the 4 Hz loop, {args.loop_ticks - 1} ticks per mode, {args.threads} torch "
                 f"thread(s), lead {args.lead}; send {send * 1e3:.1f} ms added (ms; p50 / p95)"
             )
-            print(f"{'part':<20} {'in line':>15} {'background':>15} {'ratio p50':>10} {'ratio p95':>10}")
+            others = [m for m in loops if m != "in line"]
+            print(
+                f"{'part':<20} {'in line':>15}"
+                + "".join(f" {m:>15} {'ratio p50':>9} {'ratio p95':>9}" for m in others)
+            )
             totals = {}
             for mode, r in loops.items():
                 totals[mode] = r["perception"] + r["replan (blocking)"] + r["ik"] + send
             rows = [(k, {m: loops[m][k] for m in loops}) for k in ("perception", "replan (blocking)", "ik")]
             rows.append(("tick total", totals))
             for name, values in rows:
-                a, b = values["in line"], values["background"]
+                a = values["in line"]
+                line = f"{name:<20} {_p(a, 50) * 1e3:7.1f} {_p(a, 95) * 1e3:7.1f}"
+                for m in others:
+                    b = values[m]
+                    line += (
+                        f" {_p(b, 50) * 1e3:7.1f} {_p(b, 95) * 1e3:7.1f}"
+                        f" {_p(b, 50) / _p(a, 50):9.2f} {_p(b, 95) / _p(a, 95):9.2f}"
+                    )
+                print(line)
+            for m in others:
+                bg = loops[m]
                 print(
-                    f"{name:<20} {_p(a, 50) * 1e3:7.1f} {_p(a, 95) * 1e3:7.1f} "
-                    f"{_p(b, 50) * 1e3:7.1f} {_p(b, 95) * 1e3:7.1f} "
-                    f"{_p(b, 50) / _p(a, 50):10.2f} {_p(b, 95) / _p(a, 95):10.2f}"
+                    f"   replan in the background ({m}): per plan "
+                    f"p50 {_p(bg['background'], 50) * 1e3:.0f} ms, "
+                    f"p95 {_p(bg['background'], 95) * 1e3:.0f} ms; {len(bg['background'])} plans, "
+                    f"{int(sum(x > 0 for x in bg['late']))} late, {int(sum(bg['waited']))} waited"
                 )
-            bg = loops["background"]
-            print(
-                f"{'replan (background)':<20} {'':>15} {_p(bg['background'], 50) * 1e3:7.1f} "
-                f"{_p(bg['background'], 95) * 1e3:7.1f}   (per plan; {len(bg['background'])} plans, "
-                f"{int(sum(x > 0 for x in bg['late']))} late, {int(sum(bg['waited']))} waited)"
-            )
             for mode, total in totals.items():
                 worst = float(np.max(total))
                 print(

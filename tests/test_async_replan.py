@@ -5,6 +5,8 @@ and the tiny trained policy through it."""
 from __future__ import annotations
 
 import logging
+import os
+import sys
 import threading
 from collections import deque
 from types import SimpleNamespace
@@ -237,3 +239,20 @@ def test_lerobots_inference_engine_runs_and_resets_the_background_plans():
             engine.get_action(dict(part[-1]))
         assert len(policy.replanner.history) >= 2  # the first plan and one from the thread
     assert torch.get_num_threads() == 1
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_the_plan_thread_can_run_nicer_than_the_control_thread():
+    seen: list[int] = []
+
+    class NicenessPolicy(FakePolicy):
+        def predict_action_chunk(self, history, generator=None):
+            seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+            return super().predict_action_chunk(history, generator)
+
+    policy = NicenessPolicy()
+    replanner = BackgroundReplanner(policy, 2, threaded=True, nice=5)
+    run(replanner, range(2))
+    replanner.job.wait()
+    control = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert seen == [control, min(19, control + 5)]  # the first plan in line, the next in the thread

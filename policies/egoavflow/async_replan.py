@@ -26,6 +26,7 @@ computed in line when they are started (the same schedule without a thread: dete
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import threading
 import time
@@ -42,7 +43,20 @@ logger = logging.getLogger(__name__)
 
 OBSERVATION_KEYS = (STATE, FLOW, CAMERA_POSE)
 SWITCH_INTERVAL_S = 1e-3  # the interpreter's GIL switch interval while plans run in the background
+# The plan thread's niceness above the control thread's: when both want a core the scheduler runs the
+# control loop first (benchmarks/bench_deploy.py compares 0 and 10).
+PLAN_THREAD_NICE = 10
 MAX_HELD_DEPTH_FRAMES = 4  # depth frames held while a plan is in flight (the latest ones)
+
+
+def _lower_thread_priority(increment: int) -> None:
+    """Raise the calling thread's niceness by ``increment`` (Linux: a thread id is a process id to
+    ``setpriority``); elsewhere nothing."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + increment))
+    except (AttributeError, OSError):
+        pass
 
 
 class PlanJob:
@@ -55,7 +69,9 @@ class PlanJob:
         tick: int,
         generator: torch.Generator,
         threaded: bool,
+        nice: int = 0,
     ):
+        self.nice = nice  # the thread's niceness above the process's (Linux), so the control loop goes first
         self.tick = tick  # the control tick whose observation the plan is computed from
         self.due_tick: int | None = None  # the tick it is swapped in at when it is on time
         self.started = time.perf_counter()
@@ -76,6 +92,8 @@ class PlanJob:
             self._run()
 
     def _run(self) -> None:
+        if self._thread is not None and self.nice > 0:
+            _lower_thread_priority(self.nice)
         try:
             with torch.inference_mode(self._inference_mode):
                 self.actions = self._policy.predict_action_chunk(self._history, generator=self._generator)
@@ -105,10 +123,13 @@ class BackgroundReplanner:
     """The action queue of :meth:`EgoAVFlowPolicy.select_action` with background replanning (see the
     module docstring); ``lead_steps`` is ``config.replan_lead_steps``."""
 
-    def __init__(self, policy: PreTrainedPolicy, lead_steps: int, threaded: bool = True):
+    def __init__(
+        self, policy: PreTrainedPolicy, lead_steps: int, threaded: bool = True, nice: int = PLAN_THREAD_NICE
+    ):
         self.policy = policy
         self.lead_steps = int(lead_steps)
         self.threaded = threaded
+        self.nice = nice  # the plan thread's niceness above the control thread's (Linux)
         if threaded and torch.get_num_threads() != 1:
             # Two Python threads share torch's intra-op pool: with more than one thread each, they
             # oversubscribe the cores, and code that changes the setting around a call (the kinematics)
@@ -188,7 +209,9 @@ class BackgroundReplanner:
         self.index += 1
         self.executed += 1
         if self.job is None and self.queued <= self.lead_steps:
-            self.job = PlanJob(policy, self._history(), tick, self._generator(generator), self.threaded)
+            self.job = PlanJob(
+                policy, self._history(), tick, self._generator(generator), self.threaded, self.nice
+            )
             self.job.due_tick = tick + self.queued + 1
         return action
 
