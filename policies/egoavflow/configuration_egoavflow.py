@@ -38,6 +38,9 @@ PRESET_LR: dict[str, float] = {"default": 1e-4, "small": 1e-3}
 MAX_CONDITION_GROUPS = 4
 
 
+# torch.compile's modes, for compile_training ("reduce-overhead" adds CUDA graphs on a GPU).
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+
 # torch.optim.AdamW's implementation flags per implementation name. Both flags are always given as
 # booleans: LeRobot's checkpoint loader requires the saved param groups' values to have the types of the
 # new optimizer's, so a None in one implementation and a bool in another would not resume.
@@ -198,6 +201,10 @@ class EgoAVFlowConfig(PreTrainedConfig):
     optimizer_implementation: str = "fused"  # torch's AdamW kernel: "fused", "foreach" or "for-loop"
     scheduler_name: str = "cosine"  # diffusers learning-rate schedule
     scheduler_warmup_steps: int = 500  # warm-up steps of the schedule
+    # torch.compile of the training loss (noising, the stacked transformer, the MSE; forward and
+    # backward), built at the first training forward; sampling and evaluation stay eager (docs/policy.md).
+    compile_training: bool = False  # compile the training loss with torch.compile (static shapes)
+    compile_mode: str = "default"  # torch.compile mode of compile_training (COMPILE_MODES)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -255,6 +262,8 @@ class EgoAVFlowConfig(PreTrainedConfig):
                 f"optimizer_implementation must be one of {sorted(ADAMW_IMPLEMENTATIONS)}, "
                 f"got {self.optimizer_implementation!r}"
             )
+        if self.compile_mode not in COMPILE_MODES:
+            errors.append(f"compile_mode must be one of {list(COMPILE_MODES)}, got {self.compile_mode!r}")
         if self.T_marker_robot_base is not None and (
             len(self.T_marker_robot_base) != 4 or any(len(row) != 4 for row in self.T_marker_robot_base)
         ):

@@ -664,8 +664,17 @@ class ConditionalDiffusion(nn.Module):
 
     def training_sample(self, x0: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(x_t, t, target)`` of a DDPM training step: noise then timesteps drawn, in this order."""
+        noise, t = self.draw_training_noise(x0)
+        return self.noised(x0, noise, t)
+
+    def draw_training_noise(self, x0: Tensor) -> tuple[Tensor, Tensor]:
+        """The random part of a DDPM training step: ``(noise, t)``, noise then timesteps drawn."""
         noise = torch.randn_like(x0)
         t = torch.randint(0, self.config.num_train_timesteps, (x0.shape[0],), device=x0.device)
+        return noise, t
+
+    def noised(self, x0: Tensor, noise: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The deterministic part: ``(x_t, t, target)`` from the drawn ``noise`` and ``t``."""
         target = noise if self.prediction_type == "epsilon" else x0
         return self.add_noise(x0, noise, t), t, target
 

@@ -47,6 +47,7 @@ from lerobot_egoavflow.planning.view_planner import ViewPlanner, ViewScore
 from .configuration_egoavflow import EgoAVFlowConfig
 from .diffusion_transformer import ConditionalDiffusion, MemberNet, StackedDiffusionTransformer
 from .flow_model import FlowModel
+from .inductor_cache import own_inductor_cache_dir
 from .processor_egoavflow import egoavflow_normalization_stats
 from .robot_policy import RobotPolicy
 from .view_policy import ViewPolicy
@@ -158,15 +159,32 @@ class EgoAVFlowModels(nn.Module):
         return self.members.items()
 
     def losses(
-        self, x0: dict[str, Tensor], conditions: dict[str, Tensor], valid: dict[str, Tensor | None]
+        self,
+        x0: dict[str, Tensor],
+        conditions: dict[str, Tensor],
+        valid: dict[str, Tensor | None],
+        losses_from_noise: Callable[..., dict[str, Tensor]] | None = None,
     ) -> dict[str, Tensor]:
         """Each model's DDPM loss per sample ``(B,)`` (what its ``loss`` gives), from one batched pass.
 
         ``x0[name]`` is the model's clean sequence, ``conditions`` every condition group once (the
         models read the same flow, proprioception, viewpoint and action tensors), ``valid[name]`` its
-        loss mask. Noise and timesteps are drawn model after model, as three ``loss`` calls draw them.
+        loss mask. Noise and timesteps are drawn model after model, as three ``loss`` calls draw them;
+        the rest is :meth:`losses_from_noise`, or ``losses_from_noise`` (its compiled form) when given.
         """
-        drawn = {name: model.training_sample(x0[name]) for name, model in self.members.items()}
+        noise = {name: model.draw_training_noise(x0[name]) for name, model in self.members.items()}
+        return (losses_from_noise or self.losses_from_noise)(x0, noise, conditions, valid)
+
+    def losses_from_noise(
+        self,
+        x0: dict[str, Tensor],
+        noise: dict[str, tuple[Tensor, Tensor]],
+        conditions: dict[str, Tensor],
+        valid: dict[str, Tensor | None],
+    ) -> dict[str, Tensor]:
+        """The deterministic part of :meth:`losses` given each model's drawn ``noise[name] = (noise, t)``:
+        noising, the stacked transformer and the masked MSE (what ``compile_training`` compiles)."""
+        drawn = {name: model.noised(x0[name], *noise[name]) for name, model in self.members.items()}
         predictions = self.net([d[0] for d in drawn.values()], [d[1] for d in drawn.values()], conditions)
         return {
             name: ConditionalDiffusion.masked_error(prediction, drawn[name][2], valid[name])
@@ -254,10 +272,40 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         self.register_buffer("noise_seed", torch.tensor(torch.initial_seed() % 2**63, dtype=torch.long))
         self.register_buffer("optimizer_steps", torch.zeros((), dtype=torch.long))
         self._forwards_since_update = 0
+        # compile_training's compiled EgoAVFlowModels.losses_from_noise, built by the first training
+        # forward: a plain attribute (no module), so it is in no state dict, and copies drop it.
+        self._compiled: Callable[..., dict[str, Tensor]] | None = None
         # The view search's scene, robot mesh and reward (its reward_builder and sampler replaceable).
         self.planner = ViewPlanner(**self._planner_settings())
         self.last_plan: EgoAVFlowPlan | None = None
         self.reset()
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A copy (deepcopy, pickle) compiles its own training loss: the compiled callable is bound to
+        # this policy's modules.
+        state = dict(self.__dict__)
+        state["_compiled"] = None
+        return state
+
+    def _compiled_losses(self) -> Callable[..., dict[str, Tensor]]:
+        """``self.models.losses_from_noise`` under ``torch.compile`` (``compile_training``), built once.
+
+        Only the training loss is compiled, with static shapes (``dynamic=False``): one graph for the
+        forward and one for the backward, which a batch of another size (an epoch's last, with
+        LeRobot's ``drop_last=False``) compiles once more. The noise draw stays eager, so the compiled
+        step draws the eager step's noise and timesteps; sampling and evaluation forwards stay eager.
+        """
+        if self._compiled is None:
+            cache = own_inductor_cache_dir()
+            logger.info(
+                "EgoAVFlow: compiling the training loss (torch.compile, mode %s, inductor cache %s); "
+                "the first step waits for it",
+                self.config.compile_mode,
+                cache,
+            )
+            mode = None if self.config.compile_mode == "default" else self.config.compile_mode
+            self._compiled = torch.compile(self.models.losses_from_noise, dynamic=False, mode=mode)
+        return self._compiled
 
     # ------------------------------------------------------------------ LeRobot interface
     def get_optim_params(self) -> Any:
@@ -326,6 +374,7 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                 # f's conditions hold every group pi_r and pi_v read (the same tensors).
                 FlowModel.conditions(flow, state, view, gripper),
                 {"robot": valid_action, "flow": valid_flow, "view": valid_action},
+                self._compiled_losses() if self.training and self.config.compile_training else None,
             )
         loss_robot, loss_flow, loss_view = losses["robot"], losses["flow"], losses["view"]
         loss = loss_robot + loss_flow + loss_view

@@ -1,0 +1,146 @@
+"""``compile_training``: the training loss under ``torch.compile`` computes the eager one's losses and
+gradients, compiles a fixed number of graphs over steps, stays out of the state dict, copies and
+sampling, and runs through ``lerobot-train`` (accelerate, bf16 autocast) with no LeRobot change."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from lerobot.configs import PreTrainedConfig
+from test_policy_numerics import reference_batch, reference_state_dict, tiny_policy
+
+from lerobot_egoavflow.features import CAMERA_POSE, FLOW, STATE
+
+pytestmark = pytest.mark.usefixtures("single_thread")
+LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
+
+
+def reference_policy(compile_training: bool, use_ema: bool = True):
+    policy = tiny_policy()
+    policy.config.use_ema = use_ema
+    if use_ema:  # tiny_policy has no EMA copy: rebuild with one, from the same weights
+        policy = type(policy)(policy.config)
+    policy.load_state_dict(reference_state_dict(), strict=False)
+    policy.config.compile_training = compile_training
+    return policy.train()
+
+
+def compiled_graphs() -> int:
+    from torch._dynamo.utils import counters
+
+    return counters["stats"]["unique_graphs"]
+
+
+def test_compile_settings_round_trip_and_bad_modes_are_refused(tmp_path):
+    policy = tiny_policy()
+    policy.config.compile_training, policy.config.compile_mode = True, "max-autotune-no-cudagraphs"
+    policy.config._save_pretrained(tmp_path)
+    loaded = PreTrainedConfig.from_pretrained(tmp_path)
+    assert (loaded.compile_training, loaded.compile_mode) == (True, "max-autotune-no-cudagraphs")
+    with pytest.raises(ValueError, match="compile_mode must be one of"):
+        type(policy.config)(preset="small", compile_mode="fast")
+
+
+def test_copies_and_state_dicts_hold_no_compiled_callable():
+    """The compiled loss is bound to the policy it was built for: a copy (the benchmark's, a pickled
+    policy) builds its own, and the state dict is the eager policy's."""
+    policy = reference_policy(compile_training=True)
+    keys = set(policy.state_dict())
+    policy._compiled = lambda *args: None  # stands for a built one
+    assert copy.deepcopy(policy)._compiled is None
+    assert policy._compiled is not None and set(policy.state_dict()) == keys
+
+
+@pytest.mark.slow  # two inductor compiles (forward and backward graphs): ~40 s warm, minutes cold
+def test_compiled_training_follows_the_eager_step_and_compiles_once():
+    """fp32, fixed batch, weights and seeds: each step's loss within 1e-5 and every gradient within
+    1e-4 relative of the eager policy's, over 4 steps of AdamW and EMA updates (the same noise drawn);
+    one graph compiled at the first step, none after, none by sampling; the weights match after."""
+    import torch._dynamo
+
+    torch._dynamo.reset()
+    batch = reference_batch(tiny_policy())
+    policies = {c: reference_policy(c) for c in (False, True)}
+    policies[True].noise_seed.copy_(policies[False].noise_seed)  # the same training noise
+    optimizers = {c: torch.optim.AdamW(p.get_optim_params(), lr=1e-3) for c, p in policies.items()}
+    graphs = []
+    for _ in range(4):
+        got = {}
+        for c, policy in policies.items():
+            optimizers[c].zero_grad()
+            loss, info = policy.forward(batch)
+            loss.backward()
+            got[c] = (loss.item(), info, {k: p.grad.clone() for k, p in policy.models.named_parameters()})
+            optimizers[c].step()
+            policy.update()
+        graphs.append(compiled_graphs())
+        (eager_loss, eager_info, eager_grads), (loss, info, grads) = got[False], got[True]
+        assert loss == pytest.approx(eager_loss, abs=1e-5)
+        for key in eager_info:
+            assert info[key] == pytest.approx(eager_info[key], abs=1e-5), key
+        for key, g in eager_grads.items():
+            error = (grads[key] - g).norm().item()
+            assert error <= 1e-4 * g.norm().item() + 1e-7, (key, error, g.norm().item())
+    assert graphs == [1, 1, 1, 1], graphs
+    eager, compiled = policies[False], policies[True]
+    for (key, a), b in zip(eager.state_dict().items(), compiled.state_dict().values(), strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5, msg=key)
+    assert int(compiled.ema.n_averaged) == 4
+    compiled.eval()
+    with torch.no_grad():
+        compiled.predict_action_chunk(
+            {k: batch[k][:2] for k in (STATE, FLOW, CAMERA_POSE)}, torch.Generator().manual_seed(0)
+        )
+        compiled.forward(batch)  # an evaluation forward: eager
+    assert compiled_graphs() == 1
+
+
+@pytest.mark.slow  # a lerobot-train run that compiles (~1 min warm, minutes cold)
+def test_lerobot_train_compiles_under_accelerates_bf16_autocast(tmp_path):
+    """``--policy.compile_training=true --policy.use_amp=true``: LeRobot's own loop (accelerate's
+    bf16 autocast, its gradient clipping, the optimizer, the policy's update hook) trains the compiled
+    loss, logs finite losses and saves a checkpoint whose config keeps the switch."""
+    from policy_dataset import make_policy_dataset
+
+    root = tmp_path / "dataset"
+    make_policy_dataset(root, n_episodes=2, n_frames=30)
+    out = tmp_path / "run"
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    args = [
+        "--policy.type=egoavflow",
+        "--policy.preset=small",
+        "--policy.hidden_dim=32",
+        "--policy.num_heads=2",
+        "--policy.view_sampling=prior",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.compile_training=true",
+        "--policy.use_amp=true",
+        "--dataset.repo_id=egoavflow/policy-test",
+        f"--dataset.root={root}",
+        f"--output_dir={out}",
+        "--steps=3",
+        "--save_freq=3",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--env_eval_freq=0",
+        "--log_freq=1",
+        "--wandb.enable=false",
+    ]
+    run = subprocess.run(
+        [LEROBOT_TRAIN, *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900
+    )
+    log = run.stdout + run.stderr
+    assert run.returncode == 0, log[-6000:]
+    assert "EgoAVFlow: compiling the training loss" in log, log[-3000:]
+    losses = [float(part.split(":")[1]) for part in log.split() if part.startswith("loss:")]
+    assert len(losses) == 3 and all(0 < x < 100 for x in losses), losses
+    config = json.loads((out / "checkpoints" / "000003" / "pretrained_model" / "config.json").read_text())
+    assert config["compile_training"] is True and config["use_amp"] is True
