@@ -16,7 +16,8 @@ Figures, all measured in this run on the same synthetic data (``tests/policy_dat
 3. ``select_action`` latency with ``prior`` view sampling: one replan and the mean over H steps.
 
 Usage: ``python benchmarks/bench_policy.py [--threads 2] [--device cpu|cuda] [--only training] [--profile]
-[--compile]`` (``--compile``: also the step with the stacked transformer ``torch.compile``'d).
+[--compile [MODES]]`` (``--compile``: also the step with the policy's ``compile_training`` switch, the
+first step's compile time from a cold and a warm inductor cache, and its achieved / GEMM rate).
 """
 
 from __future__ import annotations
@@ -270,8 +271,37 @@ def training_pair(bank, dataset_meta, preset: str, batch_size: int, device: str,
     )
 
 
+def compiled_step(trainer: Trainer, mode: str, preset: str) -> Callable[[], None]:
+    """The training step of a copy of ``trainer``'s policy with ``compile_training`` in ``mode``; prints
+    the first step's time with the inductor cache as the run found it (empty: cold) and again after
+    ``torch._dynamo.reset()`` on another copy (the compiled kernels on disk: warm)."""
+    import torch._dynamo
+    from torch._dynamo.utils import counters
+
+    times = []
+    for _ in range(2):
+        torch._dynamo.reset()
+        policy = copy.deepcopy(trainer.policy)
+        policy.config = copy.copy(policy.config)
+        policy.config.compile_training, policy.config.compile_mode = True, mode
+        compiled = Trainer(policy, trainer.batch, trainer.device, trainer.amp)
+        t0 = time.perf_counter()
+        compiled.step()
+        times.append(time.perf_counter() - t0)
+    graphs = counters["stats"]["unique_graphs"]
+    compiled.step()
+    if counters["stats"]["unique_graphs"] != graphs:
+        raise RuntimeError(f"compile_training (mode {mode}) compiled again at its third step")
+    print(
+        f"{preset:>8} compile_training (mode {mode}): the first step took {times[0]:.0f} s with the "
+        f"inductor cache in {os.environ.get('TORCHINDUCTOR_CACHE_DIR')} as found, {times[1]:.0f} s "
+        "after torch._dynamo.reset() (its kernels on disk)"
+    )
+    return compiled.step
+
+
 def bench_training(
-    bank, dataset_meta, device: str, presets, amp: bool = False, rounds: int = 3, compile: bool = False
+    bank, dataset_meta, device: str, presets, amp: bool = False, rounds: int = 3, compile_modes=()
 ) -> None:
     precision = "bf16 autocast" if amp else "fp32"
     print(
@@ -295,15 +325,10 @@ def bench_training(
             repeats[name] = repeats[f"{name} GEMM"] = steps
         runs["per-model"], repeats["per-model"] = per_model.step, steps
         runs["lerobot adamw"], repeats["lerobot adamw"] = lerobot_adamw.step, steps
-        if compile:
-            # The same step on a copy of the policy whose stacked transformer is torch.compile'd.
-            compiled_policy = copy.deepcopy(ours.policy)
-            compiled_policy.models.net.compile()
-            compiled = Trainer(compiled_policy, ours.batch, device, amp)
-            t0 = time.perf_counter()
-            compiled.step()
-            print(f"{preset:>8} torch.compile: the first compiled step took {time.perf_counter() - t0:.0f} s")
-            runs["compiled"], repeats["compiled"] = compiled.step, steps
+        for mode in compile_modes:
+            # The same step with the policy's compile_training switch, on a copy of the policy.
+            runs[f"compiled {mode}"] = compiled_step(ours, mode, preset)
+            repeats[f"compiled {mode}"] = steps
         rates = interleaved_rates(runs, repeats, device, rounds)
         for name in ("egoavflow", "diffusion"):
             f = figures[name]
@@ -352,10 +377,13 @@ def bench_training(
             f"{plain / e['gemm']:.0%} of its GEMM rate; the preset's fused AdamW: "
             f"{rates['egoavflow'] / rates['lerobot adamw']:.2f}x the steps/s"
         )
-        if compile:
+        for mode in compile_modes:
+            rate = rates[f"compiled {mode}"]
+            achieved = e["flops"] * rate
             print(
-                f"{preset:>8} egoavflow with its transformer compiled: {rates['compiled']:.2f} steps/s, "
-                f"{rates['compiled'] / rates['egoavflow']:.2f}x the eager steps/s"
+                f"{preset:>8} egoavflow compile_training (mode {mode}): {rate:.2f} steps/s, "
+                f"{rate / rates['egoavflow']:.2f}x the eager steps/s, achieved {achieved / 1e9:.1f} GFLOP/s "
+                f"= {achieved / e['gemm']:.0%} of its GEMM rate (eager {e['achieved'] / e['gemm']:.0%})"
             )
         del ours, theirs, per_model, lerobot_adamw
 
@@ -543,7 +571,12 @@ def main() -> None:
     )
     parser.add_argument("--profile", action="store_true", help="also profile one training step per preset")
     parser.add_argument(
-        "--compile", action="store_true", help="also time the step with the stacked transformer compiled"
+        "--compile",
+        nargs="?",
+        const="default",
+        default="",
+        help="also time the step with compile_training, in these comma-separated compile modes "
+        "(default: 'default'); the inductor cache starts empty unless TORCHINDUCTOR_CACHE_DIR is set",
     )
     parser.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds (best kept)")
     parser.add_argument("--presets", default="small,default", help="comma-separated presets to train")
@@ -553,6 +586,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     logging.disable(logging.WARNING)
     tmp = Path(tempfile.mkdtemp(prefix="bench_policy_"))
+    # compile_training's first step from an empty inductor cache (cold), unless a folder is given.
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(tmp / "inductor"))
     presets = tuple(
         p
         for p in (("small", 32, args.small_steps), ("default", 8, args.default_steps))
@@ -581,7 +616,8 @@ def main() -> None:
         if args.only in ("all", "inference"):
             bench_inference(bank, dataset.meta, args.device)
         if args.only in ("all", "training"):
-            bench_training(bank, dataset.meta, args.device, presets, rounds=args.rounds, compile=args.compile)
+            modes = tuple(m for m in args.compile.split(",") if m)
+            bench_training(bank, dataset.meta, args.device, presets, rounds=args.rounds, compile_modes=modes)
             if args.device.startswith("cuda"):
                 bench_training(bank, dataset.meta, args.device, presets, amp=True, rounds=args.rounds)
             if args.profile:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch._dynamo
 from lerobot.configs import PreTrainedConfig
 from test_policy_numerics import reference_batch, reference_state_dict, tiny_policy
 
@@ -63,9 +64,8 @@ def test_compiled_training_follows_the_eager_step_and_compiles_once():
     """fp32, fixed batch, weights and seeds: each step's loss within 1e-5 and every gradient within
     1e-4 relative of the eager policy's, over 4 steps of AdamW and EMA updates (the same noise drawn);
     one graph compiled at the first step, none after, none by sampling; the weights match after."""
-    import torch._dynamo
-
     torch._dynamo.reset()
+    before = compiled_graphs()  # dynamo's counters count over the process
     batch = reference_batch(tiny_policy())
     policies = {c: reference_policy(c) for c in (False, True)}
     policies[True].noise_seed.copy_(policies[False].noise_seed)  # the same training noise
@@ -80,7 +80,7 @@ def test_compiled_training_follows_the_eager_step_and_compiles_once():
             got[c] = (loss.item(), info, {k: p.grad.clone() for k, p in policy.models.named_parameters()})
             optimizers[c].step()
             policy.update()
-        graphs.append(compiled_graphs())
+        graphs.append(compiled_graphs() - before)
         (eager_loss, eager_info, eager_grads), (loss, info, grads) = got[False], got[True]
         assert loss == pytest.approx(eager_loss, abs=1e-5)
         for key in eager_info:
@@ -99,10 +99,11 @@ def test_compiled_training_follows_the_eager_step_and_compiles_once():
             {k: batch[k][:2] for k in (STATE, FLOW, CAMERA_POSE)}, torch.Generator().manual_seed(0)
         )
         compiled.forward(batch)  # an evaluation forward: eager
-    assert compiled_graphs() == 1
+    assert compiled_graphs() - before == 1
 
 
 @pytest.mark.slow  # a lerobot-train run that compiles (~1 min warm, minutes cold)
+@pytest.mark.timeout(1500)
 def test_lerobot_train_compiles_under_accelerates_bf16_autocast(tmp_path):
     """``--policy.compile_training=true --policy.use_amp=true``: LeRobot's own loop (accelerate's
     bf16 autocast, its gradient clipping, the optimizer, the policy's update hook) trains the compiled
@@ -144,3 +145,34 @@ def test_lerobot_train_compiles_under_accelerates_bf16_autocast(tmp_path):
     assert len(losses) == 3 and all(0 < x < 100 for x in losses), losses
     config = json.loads((out / "checkpoints" / "000003" / "pretrained_model" / "config.json").read_text())
     assert config["compile_training"] is True and config["use_amp"] is True
+
+
+def test_each_running_process_gets_its_own_inductor_cache_folder(tmp_path, monkeypatch):
+    """Slots under the cache root: a second running process takes the next free one, a process after
+    this one's exit reuses its slot (a warm cache); a folder the user set elsewhere is kept."""
+    from lerobot_egoavflow.policies.egoavflow import inductor_cache
+
+    module_file = inductor_cache.__file__
+
+    def other_process() -> str:
+        code = (
+            "import importlib.util, sys; s = importlib.util.spec_from_file_location('c', sys.argv[1]); "
+            "m = importlib.util.module_from_spec(s); s.loader.exec_module(m); "
+            "print(m.own_inductor_cache_dir(sys.argv[2]))"
+        )
+        env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_CACHE_DIR"}
+        run = subprocess.run(
+            [sys.executable, "-c", code, module_file, str(tmp_path)], env=env, capture_output=True, text=True
+        )
+        assert run.returncode == 0, run.stderr
+        return run.stdout.strip()
+
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
+    monkeypatch.setattr(inductor_cache, "_held", {})
+    mine = inductor_cache.own_inductor_cache_dir(tmp_path)
+    assert mine == str(tmp_path / "egoavflow-slot0") == os.environ["TORCHINDUCTOR_CACHE_DIR"]
+    assert other_process() == str(tmp_path / "egoavflow-slot1")
+    inductor_cache._held["lock"].close()  # as when this process exits
+    assert other_process() == str(tmp_path / "egoavflow-slot0")
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "mine"))
+    assert inductor_cache.own_inductor_cache_dir(tmp_path) == str(tmp_path / "mine")

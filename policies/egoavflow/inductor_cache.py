@@ -16,17 +16,21 @@ SLOTS = 64  # slots tried before falling back to a folder of this process's own 
 _held: dict[str, object] = {}  # the open lock file of this process's slot (kept open: the lock)
 
 
-def own_inductor_cache_dir() -> str:
-    """Set ``TORCHINDUCTOR_CACHE_DIR`` to a folder no other running process uses; returns the folder.
+def own_inductor_cache_dir(root: str | Path | None = None) -> str:
+    """Set ``TORCHINDUCTOR_CACHE_DIR`` to a folder under ``root`` (default: torch's default cache
+    folder) that no other running process uses; returns the folder.
 
-    A folder given in the environment is kept as it is (the user shares it knowingly).
+    A folder other than ``root`` given in the environment is kept as it is (shared knowingly). torch's
+    default counts as unset: importing LeRobot's policies already writes it there.
     """
-    given = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
-    if given:
-        return given
-    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+    if root is None:
+        from torch._inductor.runtime.cache_dir_utils import default_cache_dir
 
-    root = Path(default_cache_dir())
+        root = default_cache_dir()
+    root = Path(root)
+    given = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    if given and Path(given) != root:
+        return given
     folder = None
     try:
         import fcntl
