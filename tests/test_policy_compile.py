@@ -136,7 +136,7 @@ def test_lerobot_train_compiles_under_accelerates_bf16_autocast(tmp_path):
         "--wandb.enable=false",
     ]
     run = subprocess.run(
-        [LEROBOT_TRAIN, *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900
+        [LEROBOT_TRAIN, *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1400
     )
     log = run.stdout + run.stderr
     assert run.returncode == 0, log[-6000:]

@@ -12,6 +12,7 @@ its normalised model space to the planner's metres.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 from collections import deque
 from collections.abc import Callable, Iterator
@@ -364,8 +365,11 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
         # Training forwards draw their noise from the policy's own seed and step (exact resume);
         # evaluation forwards from the global stream.
         noise = self._training_noise(action.device) if self.training else contextlib.nullcontext()
+        losses_fn = self.models.losses
+        if self.training and self.config.compile_training:
+            losses_fn = functools.partial(losses_fn, losses_from_noise=self._compiled_losses())
         with noise:
-            losses = self.models.losses(
+            losses = losses_fn(
                 {
                     "robot": gripper - gripper_offset[:, None],
                     "flow": FlowModel.to_sequence(future_flow),
@@ -374,7 +378,6 @@ class EgoAVFlowPolicy(PreTrainedPolicy):
                 # f's conditions hold every group pi_r and pi_v read (the same tensors).
                 FlowModel.conditions(flow, state, view, gripper),
                 {"robot": valid_action, "flow": valid_flow, "view": valid_action},
-                self._compiled_losses() if self.training and self.config.compile_training else None,
             )
         loss_robot, loss_flow, loss_view = losses["robot"], losses["flow"], losses["view"]
         loss = loss_robot + loss_flow + loss_view
