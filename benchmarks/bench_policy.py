@@ -586,8 +586,12 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     logging.disable(logging.WARNING)
     tmp = Path(tempfile.mkdtemp(prefix="bench_policy_"))
-    # compile_training's first step from an empty inductor cache (cold), unless a folder is given.
-    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(tmp / "inductor"))
+    # compile_training's first step from an empty inductor cache (cold), unless a folder other than
+    # torch's default is given (importing LeRobot's policies writes the default into the environment).
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    if os.environ.get("TORCHINDUCTOR_CACHE_DIR") in (None, default_cache_dir()):
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(tmp / "inductor")
     presets = tuple(
         p
         for p in (("small", 32, args.small_steps), ("default", 8, args.default_steps))
