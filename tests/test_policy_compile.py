@@ -60,6 +60,7 @@ def test_copies_and_state_dicts_hold_no_compiled_callable():
 
 
 @pytest.mark.slow  # two inductor compiles (forward and backward graphs): ~40 s warm, minutes cold
+@pytest.mark.timeout(1500)
 def test_compiled_training_follows_the_eager_step_and_compiles_once():
     """fp32, fixed batch, weights and seeds: each step's loss within 1e-5 and every gradient within
     1e-4 relative of the eager policy's, over 4 steps of AdamW and EMA updates (the same noise drawn);

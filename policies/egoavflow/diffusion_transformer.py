@@ -190,17 +190,6 @@ class DiffusionTransformer(nn.Module):
 
 
 # ---------------------------------------------------------------------------- stacked members
-def attention(q: Tensor, k: Tensor, v: Tensor, dropout_p: float = 0.0) -> Tensor:
-    """``softmax(q k^T / sqrt(d)) v`` over the last two axes: torch's ``scaled_dot_product_attention``,
-    except where a CPU graph is being compiled (``compile_training``), which gets the product written
-    out: inductor fuses its softmax and scaling into its own kernels, faster than the CPU flash
-    attention kernel at these short sequences (docs/policy.md, "Training speed")."""
-    if q.device.type == "cpu" and dropout_p == 0.0 and torch.compiler.is_compiling():
-        weights = torch.softmax((q * q.shape[-1] ** -0.5) @ k.transpose(-2, -1), dim=-1)
-        return weights @ v
-    return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p)
-
-
 class StackedLinear(nn.Module):
     """``n`` linear layers of one shape applied as one batched matrix product, weight ``(n, out, in)``."""
 
@@ -262,7 +251,7 @@ class StackedSelfAttention(nn.Module):
         # q.k of the RMS-normalised q, k with gains g_q, g_k is that of q * g_q * g_k and k: one product.
         gain = (self.q_norm.weight[members] * self.k_norm.weight[members]).view(n, 1, 1, 1, hd)
         q, k = F.rms_norm(q, (hd,)) * gain, F.rms_norm(k, (hd,))  # (n, B, H, L, hd)
-        out = attention(
+        out = F.scaled_dot_product_attention(
             q.reshape(n * B, H, L, hd),
             k.reshape(n * B, H, L, hd),
             v.reshape(n * B, H, L, hd),
@@ -313,7 +302,7 @@ class StackedCrossAttention(nn.Module):
             k, v = self.to_kv(torch.stack(contexts), members).view(n, B, -1, 2, H, hd).unbind(3)
             k = self.k_norm(k.transpose(2, 3), members)
             S = k.shape[-2]
-            out = attention(
+            out = F.scaled_dot_product_attention(
                 q.reshape(n * B, H, L, hd),
                 k.reshape(n * B, H, S, hd),
                 v.transpose(2, 3).reshape(n * B, H, S, hd),
@@ -327,14 +316,14 @@ class StackedCrossAttention(nn.Module):
         for a, (k, v) in enumerate(kv):
             Bc = k.shape[0]
             if Bc == B:
-                outs.append(attention(q[a], k, v, dropout_p=dropout))
+                outs.append(F.scaled_dot_product_attention(q[a], k, v, dropout_p=dropout))
                 continue
             # Rows sharing a context attend to the same keys: fold them into the query axis (exact).
             if B % Bc:
                 raise ValueError(f"StackedCrossAttention: {B} queries cannot share {Bc} precomputed contexts")
             r = B // Bc
             q_a = q[a].view(Bc, r, H, L, hd).transpose(1, 2).reshape(Bc, H, r * L, hd)
-            out = attention(q_a, k, v, dropout_p=dropout)
+            out = F.scaled_dot_product_attention(q_a, k, v, dropout_p=dropout)
             outs.append(out.view(Bc, H, r, L, hd).transpose(1, 2).reshape(B, H, L, hd))
         out = torch.stack(outs) if n > 1 else outs[0].unsqueeze(0)
         return self.to_out(out.transpose(2, 3).reshape(n, B, L, D), members)
