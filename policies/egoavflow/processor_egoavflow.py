@@ -599,10 +599,10 @@ class EgoAVFlowJointTargetsStep(ProcessorStep):
             previous = session.last_targets.get(arm)
             if previous is not None and np.all(np.abs(previous - q_now) <= 2 * cap):
                 lo, hi = np.maximum(lo, previous - cap), np.minimum(hi, previous + cap)
-            # Last, the joint limits, a hair inside: LeRobot's rollout hands the action on as float32,
-            # and a limit rounded to float32 can lie outside the float64 one the guard checks.
+            # Last, the joint limits, 1e-4 rad inside: LeRobot's rollout hands the action on as float32,
+            # and the guard's limits may be written to fewer digits than the model's (1.5708 for pi/2).
             limits = kinematics.config
-            q_out[arm] = np.clip(np.clip(result.q[0], lo, hi), limits.lower + 1e-6, limits.upper - 1e-6)
+            q_out[arm] = np.clip(np.clip(result.q[0], lo, hi), limits.lower + 1e-4, limits.upper - 1e-4)
         session.last_targets = {arm: q.copy() for arm, q in q_out.items()}
         tick.unreachable = tuple(unreachable)
         closed = float(np.asarray(command).reshape(-1)[0] >= 0.5)
