@@ -107,3 +107,38 @@ def make_policy_dataset(
         dataset.save_episode()
     dataset.finalize()
     return dataset
+
+
+def tiny_train_args(
+    root: Path,
+    out: Path,
+    *,
+    steps: int,
+    batch_size: int = 4,
+    save_freq: int | None = None,
+    repo_id: str = "egoavflow/policy-test",
+    log_freq: int = 1,
+    extra: tuple[str, ...] = (),
+) -> list[str]:
+    """``lerobot-train`` arguments of the tests' tiny EgoAVFlow (small preset, 32 wide, 2 heads, CPU) on
+    the dataset at ``root``, checkpointing into ``out`` every ``save_freq`` steps (default: at the end);
+    ``extra`` adds options (keys not already set here)."""
+    return [
+        "--policy.type=egoavflow",
+        "--policy.preset=small",
+        "--policy.hidden_dim=32",
+        "--policy.num_heads=2",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        f"--output_dir={out}",
+        f"--steps={steps}",
+        f"--save_freq={save_freq or steps}",
+        f"--batch_size={batch_size}",
+        "--num_workers=0",
+        "--env_eval_freq=0",
+        f"--log_freq={log_freq}",
+        "--wandb.enable=false",
+        *extra,
+    ]

@@ -24,6 +24,7 @@ from lerobot_egoavflow.policies.egoavflow.processor_egoavflow import (
     EgoAVFlowLivePerceptionStep,
     rig_session,
 )
+from policy_dataset import tiny_train_args
 
 from lerobot_egoavflow.features import FLOW, STATE
 from lerobot_egoavflow.geometry.se3 import invert_transform
@@ -264,25 +265,18 @@ def sim_trained_policy(tmp_path_factory):
     run_logged(
         [
             console_script("lerobot-train"),
-            "--policy.type=egoavflow",
-            "--policy.preset=small",
-            "--policy.hidden_dim=32",
-            "--policy.num_heads=2",
-            f"--policy.n_action_steps={N_ACTION_STEPS}",
-            "--policy.device=cpu",
-            "--policy.push_to_hub=false",
-            f"--dataset.repo_id={repo_id}",
-            f"--dataset.root={out / 'dataset'}",
-            f"--output_dir={train_dir}",
-            f"--steps={TRAIN_STEPS}",
-            f"--save_freq={TRAIN_STEPS}",
-            "--batch_size=4",
-            "--num_workers=0",
-            "--env_eval_freq=0",
-            "--log_freq=10",
-            "--seed=0",
-            "--wandb.enable=false",
-            "--policy.scheduler_warmup_steps=5",
+            *tiny_train_args(
+                out / "dataset",
+                train_dir,
+                steps=TRAIN_STEPS,
+                repo_id=repo_id,
+                log_freq=10,
+                extra=(
+                    f"--policy.n_action_steps={N_ACTION_STEPS}",
+                    "--seed=0",
+                    "--policy.scheduler_warmup_steps=5",
+                ),
+            ),
         ],
         out / "train.log",
     )

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from policy_dataset import make_policy_dataset
+from policy_dataset import make_policy_dataset, tiny_train_args
 
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
 
@@ -34,25 +34,7 @@ def test_lerobot_train_runs_checkpoints_and_resumes(tmp_path):
     make_policy_dataset(root, n_episodes=2, n_frames=30, video=True)
     out = tmp_path / "run"
     log = _run(
-        [
-            "--policy.type=egoavflow",
-            "--policy.preset=small",
-            "--policy.hidden_dim=32",
-            "--policy.num_heads=2",
-            "--policy.view_sampling=prior",
-            "--policy.device=cpu",
-            "--policy.push_to_hub=false",
-            "--dataset.repo_id=egoavflow/policy-test",
-            f"--dataset.root={root}",
-            f"--output_dir={out}",
-            "--steps=4",
-            "--save_freq=2",
-            "--batch_size=4",
-            "--num_workers=0",
-            "--env_eval_freq=0",
-            "--log_freq=1",
-            "--wandb.enable=false",
-        ],
+        tiny_train_args(root, out, steps=4, save_freq=2, extra=("--policy.view_sampling=prior",)),
         tmp_path,
     )
     assert "training without decoding the video features ['observation.images.ego']" in log

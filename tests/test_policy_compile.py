@@ -109,33 +109,18 @@ def test_lerobot_train_compiles_under_accelerates_bf16_autocast(tmp_path):
     """``--policy.compile_training=true --policy.use_amp=true``: LeRobot's own loop (accelerate's
     bf16 autocast, its gradient clipping, the optimizer, the policy's update hook) trains the compiled
     loss, logs finite losses and saves a checkpoint whose config keeps the switch."""
-    from policy_dataset import make_policy_dataset
+    from policy_dataset import make_policy_dataset, tiny_train_args
 
     root = tmp_path / "dataset"
     make_policy_dataset(root, n_episodes=2, n_frames=30)
     out = tmp_path / "run"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled"}
-    args = [
-        "--policy.type=egoavflow",
-        "--policy.preset=small",
-        "--policy.hidden_dim=32",
-        "--policy.num_heads=2",
-        "--policy.view_sampling=prior",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--policy.compile_training=true",
-        "--policy.use_amp=true",
-        "--dataset.repo_id=egoavflow/policy-test",
-        f"--dataset.root={root}",
-        f"--output_dir={out}",
-        "--steps=3",
-        "--save_freq=3",
-        "--batch_size=4",
-        "--num_workers=0",
-        "--env_eval_freq=0",
-        "--log_freq=1",
-        "--wandb.enable=false",
-    ]
+    args = tiny_train_args(
+        root,
+        out,
+        steps=3,
+        extra=("--policy.view_sampling=prior", "--policy.compile_training=true", "--policy.use_amp=true"),
+    )
     run = subprocess.run(
         [LEROBOT_TRAIN, *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1400
     )

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from policy_dataset import make_policy_dataset
+from policy_dataset import make_policy_dataset, tiny_train_args
 
 BIN = Path(sys.executable).parent
 STEPS = 8
@@ -41,27 +41,13 @@ def _run(command: list[str], cwd: Path) -> str:
 
 
 def _train_args(root: Path, out: Path, batch_size: int) -> list[str]:
-    return [
-        "--policy.type=egoavflow",
-        "--policy.preset=small",
-        "--policy.hidden_dim=32",
-        "--policy.num_heads=2",
-        "--policy.view_sampling=prior",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--policy.scheduler_warmup_steps=0",
-        "--dataset.repo_id=egoavflow/policy-test",
-        f"--dataset.root={root}",
-        f"--output_dir={out}",
-        f"--steps={STEPS}",
-        f"--save_freq={STEPS}",
-        f"--batch_size={batch_size}",
-        "--num_workers=0",
-        "--env_eval_freq=0",
-        "--log_freq=1",
-        "--seed=3",
-        "--wandb.enable=false",
-    ]
+    return tiny_train_args(
+        root,
+        out,
+        steps=STEPS,
+        batch_size=batch_size,
+        extra=("--policy.view_sampling=prior", "--policy.scheduler_warmup_steps=0", "--seed=3"),
+    )
 
 
 def _losses(log: str) -> dict[int, float]:
