@@ -16,7 +16,7 @@ from lerobot_egoavflow.geometry.se3 import invert_transform
 from lerobot_egoavflow.robots.config import Z1_D435
 from lerobot_egoavflow.robots.kinematics import RobotKinematics
 from lerobot_egoavflow.sim.demos import episode_name, main
-from lerobot_egoavflow.sim.human_demos import DemoConfig, HumanDemoGenerator, hand_keypoints
+from lerobot_egoavflow.sim.human_demos import DemoConfig, HumanDemoGenerator, _min_jerk, hand_keypoints
 from lerobot_egoavflow.sim.scene import T_MARKER_WORLD
 
 torch.set_num_threads(1)
@@ -29,6 +29,18 @@ def test_hand_model_gives_back_its_frame_and_aperture(aperture, tip_x, curl, sca
     np.testing.assert_allclose(gripper_frame_from_keypoints(kp), np.eye(4), atol=1e-9)
     assert np.linalg.norm(kp[4] - kp[8]) == pytest.approx(aperture * scale)
     assert gripper_closed(kp, 0.07) == float(aperture * scale < 0.07)
+
+
+def test_min_jerk_profile_stays_within_the_unit_interval():
+    # Near s = 1 the polynomial rounds above 1 (0.99999479 gives 1 + 2.2e-16), which Slerp refuses:
+    # this stopped the 117th doll demonstration of seed 0.
+    s = np.linspace(0.999, 1.0, 200_001)
+    raw = s**3 * (10 - 15 * s + 6 * s * s)
+    assert (raw > 1.0).any()  # the rounding the clip is for
+    profile = _min_jerk(s)
+    assert profile.min() >= 0.0 and profile.max() == 1.0
+    np.testing.assert_allclose(profile, np.minimum(raw, 1.0), rtol=0, atol=1e-15)
+    assert np.all(np.diff(_min_jerk(np.linspace(-0.5, 1.5, 2001))) >= 0)
 
 
 @pytest.fixture(scope="module")

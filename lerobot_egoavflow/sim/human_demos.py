@@ -170,7 +170,8 @@ def _bones(kp_world_213: np.ndarray, elbow: np.ndarray, shoulder: np.ndarray, sc
 
 def _min_jerk(s: np.ndarray) -> np.ndarray:
     s = np.clip(s, 0.0, 1.0)
-    return s**3 * (10 - 15 * s + 6 * s * s)
+    # Clipped again: near s = 1 the polynomial rounds to 1 + 1 ulp, which Slerp refuses.
+    return np.clip(s**3 * (10 - 15 * s + 6 * s * s), 0.0, 1.0)
 
 
 def _slow_noise(
