@@ -147,6 +147,14 @@ class PlausibilityConfig:
     track_photometric_ratio: float = 5.0
     track_photometric_floor: float = 1.0
     track_min_samples: int = 20  # visible point pairs needed for that comparison
+    # On a plain region any coordinates keep their grey level, so wrong coordinates falling there look
+    # like a perfect track (read at 384x384, simulated doll demonstrations changed by 0.6 grey levels
+    # where their correct tracks, on the doll's texture, changed by 5). So the same comparison is made
+    # again on the samples whose pixel has texture (gradient of the blurred image at least
+    # track_min_gradient grey levels per pixel), and tracks are refused only if they also change more
+    # there, by track_textured_ratio (the doll's correct tracks: 0.4-1.0x the 384x384 reading's).
+    track_min_gradient: float = 2.0
+    track_textured_ratio: float = 1.5
     # ... and the other resolution's change must be below this share of the change at its points held
     # still (its tracks follow the image's motion; a plain region where nothing changes decides nothing).
     track_still_ratio: float = 0.5
@@ -239,20 +247,27 @@ def check_hand(
 
 
 def _photometric_change(
-    gray_thw: np.ndarray, frames: np.ndarray, uv_tn2: np.ndarray, vis_tn: np.ndarray
+    gray_thw: np.ndarray,
+    gradient_khw: np.ndarray,
+    frames: np.ndarray,
+    uv_tn2: np.ndarray,
+    vis_tn: np.ndarray,
+    min_gradient: float,
 ) -> tuple[float, float, int]:
     """Median absolute grey-level change of the tracked points from frame ``t`` to ``t + 1`` (for ``t``
     in ``frames``, the rows of ``gray_thw`` holding frames ``t`` and ``t + 1``), the same at the
-    points' frame-``t`` pixels held still, and the samples used.
+    points' frame-``t`` pixels held still, and the samples used; then the median change and the
+    samples of those whose frame-``t`` pixel has a gradient magnitude (``gradient_khw[i]`` for
+    ``frames[i]``) of at least ``min_gradient``.
 
     A point tracked correctly keeps its grey level (brightness constancy, what the tracker relies on);
     coordinates at another resolution land on other pixels in each frame. Held still, the points show
-    how much the image changes there anyway: on a plain surface both are small.
+    how much the image changes there anyway. On a plain surface every reading keeps its grey level.
     """
     from scipy.ndimage import map_coordinates
 
     h, w = gray_thw.shape[1:]
-    changes, still = [], []
+    changes, still, textured = [], [], []
     for i, t in enumerate(frames):
         a, b = uv_tn2[t], uv_tn2[t + 1]
         ok = vis_tn[t] & vis_tn[t + 1]
@@ -264,10 +279,18 @@ def _photometric_change(
             gs = map_coordinates(gray_thw[2 * i + 1], [a[ok, 1], a[ok, 0]], order=1)
             changes.append(np.abs(ga - gb))
             still.append(np.abs(ga - gs))
+            textured.append(map_coordinates(gradient_khw[i], [a[ok, 1], a[ok, 0]], order=1) >= min_gradient)
     if not changes:
-        return float("inf"), float("inf"), 0
-    c = np.concatenate(changes)
-    return float(np.median(c)), float(np.median(np.concatenate(still))), len(c)
+        return float("inf"), float("inf"), 0, float("inf"), 0
+    c, tex = np.concatenate(changes), np.concatenate(textured)
+    level_textured = float(np.median(c[tex])) if tex.any() else float("inf")
+    return (
+        float(np.median(c)),
+        float(np.median(np.concatenate(still))),
+        len(c),
+        level_textured,
+        int(tex.sum()),
+    )
 
 
 def check_tracks(
@@ -299,7 +322,7 @@ def check_tracks(
     sizes = [
         (w, h) for w, h in _COMMON_SIZES if (w, h) != (W, H) and u_max <= w - 1 + m and v_max <= h - 1 + m
     ]
-    change = {}
+    change, change_textured = {}, {}
     if rgb_thw3 is not None and len(uv_tn2) > 1 and sizes:
         import cv2
 
@@ -313,9 +336,20 @@ def check_tracks(
                 for k in (0, 1)
             ]
         )
+        # Sobel over 8: grey levels per pixel.
+        gradient = np.stack(
+            [
+                np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)) / 8.0
+                for g in gray[::2]
+            ]
+        )
         for size in [(W, H), *sizes]:
             scale = np.array([W / size[0], H / size[1]])
-            level, level_still, n = _photometric_change(gray, frames, uv_tn2 * scale, vis)
+            level, level_still, n, level_tex, n_tex = _photometric_change(
+                gray, gradient, frames, uv_tn2 * scale, vis, config.track_min_gradient
+            )
+            if n_tex >= config.track_min_samples:
+                change_textured[size] = level_tex
             # Another size counts only where its tracks explain the image motion (far better than
             # points held still); the video's own size always counts.
             if n >= config.track_min_samples and (
@@ -336,7 +370,16 @@ def check_tracks(
         )
     if (W, H) in change and guess in change:
         own, best = change[(W, H)], change[guess]
-        if own > config.track_photometric_ratio * max(best, config.track_photometric_floor):
+        # With texture under the video's own reading, that reading must change more there too
+        # (one whose samples lie almost all on plain regions is no evidence); without, all samples decide.
+        textured_agrees = (W, H) not in change_textured or (
+            guess in change_textured
+            and change_textured[(W, H)] > config.track_textured_ratio * change_textured[guess]
+        )
+        if (
+            own > config.track_photometric_ratio * max(best, config.track_photometric_floor)
+            and textured_agrees
+        ):
             raise RawFormatError(
                 name,
                 file,

@@ -131,3 +131,19 @@ def test_the_human_head_camera_poses_are_within_the_z1s_reach(task):
     )
     T_across_cam = invert_transform(across.T_marker_base) @ np.concatenate(poses)
     assert not kin.inverse(T_across_cam).converged.any()
+
+
+@pytest.mark.slow  # renders a whole demonstration (~4 s)
+def test_correct_tracks_on_a_textured_object_are_not_read_as_another_resolution():
+    """doll demonstration 5 (seed 5): its correct tracks change by about 5 grey levels along the doll's
+    texture, while read as 384x384 coordinates they fall on plain regions and change by 0.6. Counting the
+    textured samples alone, the tracks read right change less, so they are kept; with no sample counted
+    as textured (the all-samples comparison alone) the same tracks are refused as 384x384 ones."""
+    from lerobot_egoavflow.conversion.quality import PlausibilityConfig, check_tracks
+    from lerobot_egoavflow.conversion.raw_format import RawFormatError
+
+    raw, _ = HumanDemoGenerator("doll", DemoConfig()).generate(np.random.default_rng(5), "doll_0005")
+    args = ("doll_0005", "cotracker", raw.tracks, raw.visibility, raw.camera)
+    check_tracks(*args, PlausibilityConfig(), raw.rgb)
+    with pytest.raises(RawFormatError, match="computed at 384x384, not on this 320x240 video"):
+        check_tracks(*args, PlausibilityConfig(track_min_gradient=float("inf")), raw.rgb)
