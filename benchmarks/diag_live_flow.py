@@ -4,7 +4,7 @@ Runs scripted-oracle episodes with the live tracker and, per point-step, compare
 the truth: the position error while both see a point (split by how the point was found: LK from its
 template, or its predicted pixel alone), and the indicator disagreements split into misses (truth
 visible, live not) and false sightings (live seen, truth occluded or out of the image). ``--per-step``
-prints each tick's indicators, errors (mm), pixel errors, motion hypotheses (``live_flow.MOTIONS``
+prints each tick's indicators, errors (mm), pixel errors, the tracker's internal estimate's error (mm), motion hypotheses (``live_flow.MOTIONS``
 index), support counts and the estimated against the true motion (mm).
 
 Run: ``python benchmarks/diag_live_flow.py --task spray --seeds 1000 1001 --steps 40``.
@@ -13,12 +13,24 @@ Run: ``python benchmarks/diag_live_flow.py --task spray --seeds 1000 1001 --step
 from __future__ import annotations
 
 import argparse
+import time
 from dataclasses import replace
 
 import numpy as np
 
 from lerobot_egoavflow.geometry.se3 import transform_points
-from lerobot_egoavflow.perception.live_flow import LiveFlow, LiveFlowConfig
+from lerobot_egoavflow.perception.live_flow import (
+    LK_CORRECTION,
+    LK_FB,
+    LK_STATUS,
+    LOST_BY,
+    LOW_NCC,
+    LiveFlow,
+    LiveFlowConfig,
+)
+
+EDGE_PX = 20  # a true pixel this close to the border counts as "at the edge" in the breakdown
+NEAR_GRIPPER_M = 0.06  # a true point this close to the WidowX's tool counts as "at the gripper"
 
 
 def run_episode(task: str, seed: int, steps: int, size: tuple[int, int], config: LiveFlowConfig | None):
@@ -33,11 +45,23 @@ def run_episode(task: str, seed: int, steps: int, size: tuple[int, int], config:
         env._live = LiveFlow(env.camera, transform_points(T_MARKER_WORLD, env._held_points), config)
         obs = env._observation()
     oracle.reset()
+    # LiveFlow.step's own time per tick (the tick of t=0 ran inside reset, untimed).
+    timings = [float("nan")]
+    live_step = env._live.step
+
+    def timed_step(*args, **kwargs):
+        start = time.perf_counter()
+        out = live_step(*args, **kwargs)
+        timings.append(time.perf_counter() - start)
+        return out
+
+    env._live.step = timed_step
     rows = []
     previous = None
     for t in range(steps):
         truth = transform_points(T_MARKER_WORLD, env.task_spec.points_world(env.object_pose_world()))
         live = env._live
+        tool = T_MARKER_WORLD @ env.scene.body_pose(env.wx.tool_body)
         true_motion = (
             np.zeros(len(truth)) if previous is None else np.linalg.norm(truth - previous, axis=1) * 1e3
         )
@@ -58,6 +82,14 @@ def run_episode(task: str, seed: int, steps: int, size: tuple[int, int], config:
                 "truth_uv": env.camera.project(
                     transform_points(np.linalg.inv(T_MARKER_WORLD @ env.T_world_cam()), truth)
                 )[0],
+                "estimate_mm": np.linalg.norm(live._estimate - truth, axis=1) * 1e3,
+                "lost_by": live.lost_by.copy(),
+                "lk_rejects": live.lk_rejects.copy(),
+                "depth_residual_mm": live.depth_residual * 1e3,
+                "carried": live.carried.copy(),
+                "gripper_closed": bool(env._gripper_closed > 0.5),
+                "gripper_mm": np.linalg.norm(truth - tool[:3, 3], axis=1) * 1e3,
+                "step_s": timings[-1],
             }
         )
         obs, _, terminated, truncated, _ = env.step(oracle.act())
@@ -100,6 +132,77 @@ def summarise(rows: list[dict]) -> dict[str, float]:
     }
 
 
+HISTORY = ("never_seen", "reappeared", "lost_now", "still_lost")
+
+
+def misses(rows: list[dict], size: tuple[int, int]) -> list[dict]:
+    """Every point-step of one episode that the truth sees and the live flow does not, with why the
+    tracker dropped it (``LiveFlow.lost_by`` and ``lk_rejects``) and its situation: its history
+    (``HISTORY``: never seen live before; the truth hid it on the previous tick; both saw it on the
+    previous tick; the truth saw it and the tracker did not), the gripper closed, the object moving
+    (more than 2 mm since the last tick), the true pixel within ``EDGE_PX`` of the border, the true
+    point within ``NEAR_GRIPPER_M`` of the WidowX's tool."""
+    h, w = size
+    out = []
+    ever_seen = np.zeros(len(rows[0]["visible"]), dtype=bool)
+    for k, r in enumerate(rows):
+        seen = r["flow"][:, 3] > 0.5
+        prev = rows[k - 1] if k else None
+        for i in np.flatnonzero(r["visible"] & ~seen):
+            if not ever_seen[i]:
+                history = "never_seen"
+            elif prev is None or not prev["visible"][i]:
+                history = "reappeared"
+            elif prev["flow"][i, 3] > 0.5:
+                history = "lost_now"
+            else:
+                history = "still_lost"
+            u, v = r["truth_uv"][i]
+            out.append(
+                {
+                    "t": r["t"],
+                    "point": int(i),
+                    "lost_by": LOST_BY[r["lost_by"][i]],
+                    "lk_rejects": int(r["lk_rejects"][i]),
+                    "depth_residual_mm": float(r["depth_residual_mm"][i]),
+                    "history": history,
+                    "closed": r["gripper_closed"],
+                    "moving": bool(r["true_motion_mm"][i] > 2.0),
+                    "edge": bool(min(u, v, w - 1 - u, h - 1 - v) < EDGE_PX),
+                    "at_gripper": bool(r["gripper_mm"][i] < NEAR_GRIPPER_M * 1e3),
+                    "carried": bool(r["carried"][i]),
+                }
+            )
+        ever_seen |= seen
+    return out
+
+
+def print_breakdown(records: list[dict], n_point_steps: int) -> None:
+    """The misses counted by rule and history, by LK's rejecting rules, and by situation."""
+    print(f"visible but lost: {len(records)} of {n_point_steps} point-steps")
+    if not records:
+        return
+    print("  rule \\ history  " + " ".join(f"{c:>10s}" for c in HISTORY) + "      total")
+    for reason in LOST_BY[1:]:
+        counts = [sum(m["lost_by"] == reason and m["history"] == c for m in records) for c in HISTORY]
+        if sum(counts):
+            print(f"  {reason:15s} " + " ".join(f"{c:10d}" for c in counts) + f" {sum(counts):10d}")
+    bits = {"lk_status": LK_STATUS, "fb": LK_FB, "correction": LK_CORRECTION, "low_ncc": LOW_NCC}
+    lk = [m for m in records if m["lost_by"] == "lk_lost"]
+    print(
+        "  lk_lost, rejected by: "
+        + ", ".join(f"{k} {sum(bool(m['lk_rejects'] & b) for m in lk)}" for k, b in bits.items())
+    )
+    jumps = [m["depth_residual_mm"] for m in records if m["lost_by"] == "depth_jump"]
+    if jumps:
+        print(
+            "  depth_jump residuals (mm, measured - predicted): "
+            f"{np.round(sorted(jumps)).astype(int).tolist()}"
+        )
+    flags = ("closed", "moving", "edge", "at_gripper", "carried")
+    print("  situation: " + ", ".join(f"{f} {sum(m[f] for m in records)}" for f in flags))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="spray")
@@ -116,11 +219,13 @@ def main() -> None:
             k, v = item.split("=")
             kw[k] = type(getattr(LiveFlowConfig(), k))(eval(v)) if k != "lk" else v
         config = replace(LiveFlowConfig(), **kw)
-    all_rows = []
+    all_rows, all_misses = [], []
     for seed in args.seeds:
         rows = run_episode(args.task, seed, args.steps, tuple(args.size), config)
         s = summarise(rows)
         all_rows += rows
+        episode_misses = misses(rows, tuple(args.size))
+        all_misses += [{"seed": seed, **m} for m in episode_misses]
         print(seed, " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()))
         if args.per_step:
             for r in rows:
@@ -131,12 +236,26 @@ def main() -> None:
                     f"  t={r['t']:2d} vis={''.join(map(str, r['visible'].astype(int)))} "
                     f"seen={''.join(map(str, seen))} lk={''.join(map(str, r['tracked'].astype(int)))} "
                     f"err={np.round(e).astype(int).tolist()} px={np.round(px, 1).tolist()} "
+                    f"est={np.round(r['estimate_mm']).astype(int).tolist()} "
                     f"hyp={''.join(map(str, r['hypothesis']))} sup={r['supports'].tolist()} "
                     f"mot={np.round(r['motion_mm']).astype(int).tolist()} "
                     f"true_mot={np.round(r['true_motion_mm']).astype(int).tolist()}"
                 )
+            for m in episode_misses:
+                print(
+                    f"  miss t={m['t']:2d} point {m['point']}: {m['lost_by']} (lk bits {m['lk_rejects']}, "
+                    f"depth {m['depth_residual_mm']:+.0f} mm) {m['history']}"
+                    + "".join(f" {f}" for f in ("closed", "moving", "edge", "at_gripper", "carried") if m[f])
+                )
     s = summarise(all_rows)
     print("all", " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()))
+    print_breakdown(all_misses, sum(len(r["visible"]) for r in all_rows))
+    step_ms = np.array([r["step_s"] for r in all_rows]) * 1e3
+    step_ms = step_ms[np.isfinite(step_ms)]
+    print(
+        f"LiveFlow.step: median {np.median(step_ms):.1f} ms, "
+        f"90th percentile {np.percentile(step_ms, 90):.1f} ms per tick"
+    )
 
 
 if __name__ == "__main__":

@@ -39,11 +39,17 @@ from lerobot_egoavflow.flow3d import DEFAULT_DEPTH_WINDOW, hold_last_valid, robu
 from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
 
-from .tracker import LKConfig, to_gray, track_points
+from .tracker import LKConfig, to_gray, track_points, track_points_fb
 
 # A point's motion hypotheses between ticks, in this order (``LiveFlow.hypothesis``).
 MOTIONS = ("supports", "static", "gripper")
 GRIPPER = MOTIONS.index("gripper")
+# Why a point was not seen in the last tick (``LiveFlow.lost_by``; "seen" when it was): no hypothesis
+# projects into the image; LK rejected every attempt and its predicted pixel did not match its template;
+# no depth at the pixel found; the depth there is another surface's; the pixel found is at the border.
+LOST_BY = ("seen", "out_of_view", "lk_lost", "no_depth", "depth_jump", "edge")
+# Which rules rejected a point's LK attempts in the last tick (``LiveFlow.lk_rejects``, bits).
+LK_STATUS, LK_FB, LK_CORRECTION, LOW_NCC = 1, 2, 4, 8
 
 
 @dataclass(frozen=True)
@@ -54,6 +60,7 @@ class LiveFlowConfig:
         0.02  # a point found at its prediction alone is seen when depth matches within this
     )
     depth_window: int = DEFAULT_DEPTH_WINDOW  # robust depth window, pixels (as the converter)
+    thin_depth_window: int = 3  # ... and where that window finds too few readings of the point's surface
     margin_px: float = 3.0  # a point this close to the border counts as outside the image
     min_supports: int = 3  # support features a query point needs for a motion prediction
     max_supports: int = 20  # support features seeded per query point
@@ -148,6 +155,11 @@ class LiveFlow:
         self.tracked = np.zeros(n, dtype=bool)  # ... by LK (else found at its predicted pixel)
         self.hypothesis = np.zeros(n, dtype=np.int64)  # the motion hypothesis each point took (MOTIONS)
         self.carried = np.zeros(n, dtype=bool)  # near the closed gripper and moving with it
+        # Diagnostics of the last tick: why each point was not seen (LOST_BY index), which rules rejected
+        # its LK attempts (LK_* bits), and its measured minus predicted depth (m, NaN without a reading).
+        self.lost_by = np.zeros(n, dtype=np.int64)
+        self.lk_rejects = np.zeros(n, dtype=np.int64)
+        self.depth_residual = np.full(n, np.nan)
         self._gripper_was_closed = False
         self.template_gray: list[np.ndarray | None] = [None] * n  # the last image each point was seen in
         self.template_depth: list[np.ndarray | None] = [None] * n  # ... its depth image
@@ -231,6 +243,9 @@ class LiveFlow:
         found = np.full((n, 2), np.nan)
         chosen = np.zeros(n, dtype=np.int64)
         tracked = np.zeros(n, dtype=bool)
+        rejects = np.zeros(n, dtype=np.int64)
+        warped_of: dict[int, np.ndarray] = {}  # each template warped into the live view, by id
+        in_view_any = np.zeros(n, dtype=bool)
         for template in {id(t): t for t in self.template_gray if t is not None}.values():
             idx = np.flatnonzero(np.array([t is template for t in self.template_gray]))
             # The template as it was (the point's own motion) and, where asked, warped into the live
@@ -247,19 +262,25 @@ class LiveFlow:
                     self.camera,
                 )
                 sources.append((warped, uv_static[idx]))
+                warped_of[id(template)] = warped
             for h, (guess, z_pred) in enumerate(zip(guesses, depths, strict=True)):
                 in_view = self.camera.in_image(guess[idx], cfg.margin_px) & (z_pred[idx] > 0)
+                # carried: the gripper's motion only
+                in_view &= self.carried[idx] == (h == GRIPPER)
+                in_view_any[idx] |= in_view
                 for source, source_uv in sources:
-                    uv, ok = track_points(source, source_uv, gray, guess[idx], cfg.lk)
-                    ok &= in_view & (
-                        self.carried[idx] == (h == GRIPPER)
-                    )  # carried: the gripper's motion only
+                    uv, status, fb = track_points_fb(source, source_uv, gray, guess[idx], cfg.lk)
+                    ok = status & (fb <= cfg.lk.fb_max_px) & in_view
+                    rejects[idx] |= np.where(in_view & ~status, LK_STATUS, 0)
+                    rejects[idx] |= np.where(in_view & status & (fb > cfg.lk.fb_max_px), LK_FB, 0)
                     # Where the supports predict the point, LK only refines: a larger jump is LK sliding
                     # along a silhouette or onto the texture's next period.
                     jump_px = np.linalg.norm(uv - guess[idx], axis=1)
                     # The same for a carried point and the gripper's motion.
                     predicted = supported[idx] if h == 0 else self.carried[idx] & (h == GRIPPER)
-                    ok &= ~(predicted & (jump_px > cfg.max_correction_px))
+                    too_far = predicted & (jump_px > cfg.max_correction_px)
+                    rejects[idx] |= np.where(ok & too_far, LK_CORRECTION, 0)
+                    ok &= ~too_far
                     score = np.where(ok, patch_ncc(source, source_uv, gray, uv, cfg.patch_px), -np.inf)
                     if h == GRIPPER:  # the prior of a point near the closed gripper: it moves with it
                         score = score + cfg.carried_prior_ncc * self.carried[idx]
@@ -274,6 +295,7 @@ class LiveFlow:
                     continue
                 if self.carried[i] != (h == GRIPPER):
                     continue
+                in_view_any[i] = True
                 if self.template_gray[i] is None or self.carried[i]:
                     found[i], chosen[i] = guess[i], h
                     break
@@ -282,18 +304,39 @@ class LiveFlow:
                 score = patch_ncc(
                     self.template_gray[i], self.template_uv[i : i + 1], gray, guess[i : i + 1], cfg.patch_px
                 )[0]
+                if id(self.template_gray[i]) in warped_of:  # ... or its template seen from the live view
+                    warped_score = patch_ncc(
+                        warped_of[id(self.template_gray[i])],
+                        uv_static[i : i + 1],
+                        gray,
+                        guess[i : i + 1],
+                        cfg.patch_px,
+                    )[0]
+                    score = max(score, warped_score)
                 if score >= cfg.min_ncc and score > best[i]:
                     best[i], found[i], chosen[i] = score, guess[i], h
+                elif score < cfg.min_ncc:
+                    rejects[i] |= LOW_NCC
         candidate = np.all(np.isfinite(found), axis=1)
         # A point found nowhere keeps moving as it last did (a carried point stays with the gripper).
         chosen = np.where(candidate, chosen, np.minimum(self.hypothesis, len(hypotheses) - 1))
         z_pred = np.choose(chosen, depths)
         z = np.full(n, np.nan)
         if candidate.any():
-            z[candidate] = robust_depth_at(depth[None], found[candidate][None], window=cfg.depth_window)[0]
-        # The public code's 10 cm rule for a point LK found from a motion it had to guess; a point found
-        # at its prediction alone, or carried (the gripper's motion is known), must match its depth closely.
-        jump = np.where(tracked & ~self.carried, cfg.max_depth_jump_m, cfg.same_surface_m)
+            z[candidate] = self._depth_at(depth, found[candidate], z_pred[candidate])
+        # A point found at its prediction alone, or carried (the gripper's motion is known), must match
+        # its depth within ``same_surface_m``. One LK moved from its prediction may also have moved in
+        # depth, by as much as LK moved it sideways (the shift in pixels at its depth), up to the public
+        # code's 10 cm rule: a reading farther off is another surface (a silhouette's background, an
+        # occluder), not the point.
+        correction_m = np.linalg.norm(found - np.stack(guesses)[chosen, np.arange(n)], axis=1)
+        with np.errstate(invalid="ignore"):
+            correction_m *= np.where(z_pred > 0, z_pred, 0.0) / self.camera.fx
+        jump = np.where(
+            tracked & ~self.carried,
+            np.minimum(cfg.max_depth_jump_m, cfg.same_surface_m + np.nan_to_num(correction_m)),
+            cfg.same_surface_m,
+        )
         with np.errstate(invalid="ignore"):
             seen = candidate & np.isfinite(z) & (np.abs(z - z_pred) <= jump)
             seen &= self.camera.in_image(found, cfg.margin_px)
@@ -302,6 +345,14 @@ class LiveFlow:
         self.points = hold_last_valid(
             np.stack([self.points, observed]), np.stack([np.ones_like(seen), seen])
         )[1]
+        lost_by = np.full(n, LOST_BY.index("depth_jump"))
+        lost_by[candidate & ~np.isfinite(z)] = LOST_BY.index("no_depth")
+        lost_by[~candidate] = LOST_BY.index("lk_lost")
+        lost_by[~candidate & ~in_view_any] = LOST_BY.index("out_of_view")
+        with np.errstate(invalid="ignore"):
+            lost_by[candidate & (np.abs(z - z_pred) <= jump) & ~seen] = LOST_BY.index("edge")
+        lost_by[seen] = LOST_BY.index("seen")
+        self.lost_by, self.lk_rejects, self.depth_residual = lost_by, rejects, z - z_pred
         # An unseen point's estimate follows its chosen motion (a carried point is looked for where the
         # gripper took it); supports of a point that did not take their motion are on another body.
         self._estimate = np.where(seen[:, None], observed, np.stack(hypotheses)[chosen, np.arange(n)])
@@ -335,6 +386,20 @@ class LiveFlow:
         self._seed_supports(gray, depth, T_marker_cam)
         self._previous_gray = gray
         return np.concatenate([self.points, seen[:, None].astype(np.float64)], axis=1)
+
+    def _depth_at(self, depth: np.ndarray, uv_n2: np.ndarray, z_pred: np.ndarray) -> np.ndarray:
+        """The converter's robust depth ``(N,)`` at each pixel; where its window finds too few readings of
+        the centre's surface (a thin part, a silhouette), the same rule in ``thin_depth_window``, kept
+        only within ``same_surface_m`` of the predicted depth ``z_pred`` (at a silhouette the centre
+        pixel may be the background's)."""
+        cfg = self.config
+        z = robust_depth_at(depth[None], uv_n2[None], window=cfg.depth_window)[0]
+        thin = ~np.isfinite(z)
+        if thin.any() and cfg.thin_depth_window < cfg.depth_window:
+            z_thin = robust_depth_at(depth[None], uv_n2[thin][None], window=cfg.thin_depth_window)[0]
+            with np.errstate(invalid="ignore"):
+                z[thin] = np.where(np.abs(z_thin - z_pred[thin]) <= cfg.same_surface_m, z_thin, np.nan)
+        return z
 
     def _support_motion(
         self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray, T_delta: np.ndarray | None

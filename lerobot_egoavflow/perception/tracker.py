@@ -49,10 +49,24 @@ def track_points(
     LK's status, a finite result inside the image, and the forward-backward check.
     """
     cfg = config or LKConfig()
+    uv, status, fb = track_points_fb(source_gray, source_uv_n2, target_gray, guess_n2, cfg)
+    return uv, status & (fb <= cfg.fb_max_px)
+
+
+def track_points_fb(
+    source_gray: np.ndarray,
+    source_uv_n2: np.ndarray,
+    target_gray: np.ndarray,
+    guess_n2: np.ndarray | None = None,
+    config: LKConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`track_points` before its forward-backward check: ``(uv_n2, status_n, fb_error_px_n)``,
+    ``status`` being LK's status both ways and a finite result inside the image."""
+    cfg = config or LKConfig()
     src = np.asarray(source_uv_n2, dtype=np.float32).reshape(-1, 1, 2)
     n = len(src)
     if n == 0:
-        return np.empty((0, 2)), np.empty(0, dtype=bool)
+        return np.empty((0, 2)), np.empty(0, dtype=bool), np.empty(0)
     guess = src.copy() if guess_n2 is None else np.asarray(guess_n2, dtype=np.float32).reshape(-1, 1, 2)
     guess = np.where(np.isfinite(guess), guess, src)
     lk = {
@@ -72,8 +86,8 @@ def track_points(
     inside = np.all(np.isfinite(fwd), axis=1) & (fwd[:, 0] >= 0) & (fwd[:, 0] <= w - 1)
     inside &= (fwd[:, 1] >= 0) & (fwd[:, 1] <= h - 1)
     fb = np.linalg.norm(back - src.reshape(-1, 2), axis=1)
-    ok = (st_f.reshape(-1) == 1) & (st_b.reshape(-1) == 1) & inside & (fb <= cfg.fb_max_px)
-    return fwd, ok
+    status = (st_f.reshape(-1) == 1) & (st_b.reshape(-1) == 1) & inside
+    return fwd, status, np.where(np.isfinite(fb), fb, np.inf)
 
 
 class CoTrackerOnline:
