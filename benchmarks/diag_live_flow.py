@@ -3,9 +3,15 @@
 Runs scripted-oracle episodes with the live tracker and, per point-step, compares the live flow with
 the truth: the position error while both see a point (split by how the point was found: LK from its
 template, or its predicted pixel alone), and the indicator disagreements split into misses (truth
-visible, live not) and false sightings (live seen, truth occluded or out of the image). ``--per-step``
-prints each tick's indicators, errors (mm), pixel errors, the tracker's internal estimate's error (mm), motion hypotheses (``live_flow.MOTIONS``
-index), support counts and the estimated against the true motion (mm).
+visible, live not) and false sightings (live seen, truth occluded or out of the image). The misses are
+broken down by the rule that dropped the point (``live_flow.LOST_BY``, and which LK checks rejected
+it), by its history (lost this tick, never found again, just reappeared) and by its situation (gripper
+closed, object moving, image edge, near the gripper, carried); the last line is ``LiveFlow.step``'s
+time per tick. ``--per-step`` prints each tick's indicators, errors (mm), pixel errors, the tracker's
+internal estimate's error (mm), motion hypotheses (``live_flow.MOTIONS`` index), support counts, the
+estimated against the true motion (mm), and every miss.
+
+Settings are chosen on seeds 1000-1004 and 1008-1015; tests/test_perception.py holds out 1005-1007.
 
 Run: ``python benchmarks/diag_live_flow.py --task spray --seeds 1000 1001 --steps 40``.
 """

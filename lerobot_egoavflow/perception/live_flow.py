@@ -12,13 +12,19 @@ Every tick, for each query point:
    and both camera poses (:func:`warp_to_view`), and LK refines the predicted pixel from the warped
    template to the live image, with a forward-backward check
    (:func:`~lerobot_egoavflow.perception.tracker.track_points`); a supported point may move at most
-   ``max_correction_px`` from its prediction. A point LK loses is looked for at its predicted pixel;
+   ``max_correction_px`` from its prediction. A point LK loses is looked for at its predicted pixel,
+   where the image must still correlate with its template, as it was or warped into the live view;
 4. the depth at the found pixel is read as the converter reads it (a robust window median,
    :func:`~lerobot_egoavflow.flow3d.robust_depth_at`) and unprojected into the marker frame;
-5. depth consistency (the public EgoAVFlow code's rule): a reading more than ``max_depth_jump_m`` (10 cm)
-   from the predicted depth is another surface, so the point is occluded (``same_surface_m`` for a
-   point found at its prediction alone);
-6. the last-valid rule of the converter (:func:`~lerobot_egoavflow.flow3d.hold_last_valid`): an unseen
+5. depth consistency (the public EgoAVFlow code's rule): a reading more than ``max_depth_jump_m``
+   (10 cm) nearer than the predicted depth is an occluder; one behind it by more than
+   ``same_surface_m`` plus the 3D size of LK's correction is the background beside a silhouette; in
+   both the point is not seen (``same_surface_m`` both ways for a point found at its prediction alone
+   or carried);
+6. a carried point not seen is looked for again where the object's own motion takes it: the gripper's
+   motion shifted by how the carried points seen this tick moved against it (the object slipping in
+   the grasp), refined by LK and checked by depth (``_reacquire_carried``);
+7. the last-valid rule of the converter (:func:`~lerobot_egoavflow.flow3d.hold_last_valid`): an unseen
    point keeps its last observed position in the marker frame, with indicator 0.
 
 A point that has no image of its own yet (occluded when tracking started) is found by depth alone: it
@@ -60,7 +66,6 @@ class LiveFlowConfig:
         0.02  # a point found at its prediction alone is seen when depth matches within this
     )
     depth_window: int = DEFAULT_DEPTH_WINDOW  # robust depth window, pixels (as the converter)
-    thin_depth_window: int = 3  # ... and where that window finds too few readings of the point's surface
     margin_px: float = 3.0  # a point this close to the border counts as outside the image
     min_supports: int = 3  # support features a query point needs for a motion prediction
     max_supports: int = 20  # support features seeded per query point
@@ -323,28 +328,26 @@ class LiveFlow:
         z_pred = np.choose(chosen, depths)
         z = np.full(n, np.nan)
         if candidate.any():
-            z[candidate] = self._depth_at(depth, found[candidate], z_pred[candidate])
+            z[candidate] = robust_depth_at(depth[None], found[candidate][None], window=cfg.depth_window)[0]
         # A point found at its prediction alone, or carried (the gripper's motion is known), must match
-        # its depth within ``same_surface_m``. One LK moved from its prediction may also have moved in
-        # depth, by as much as LK moved it sideways (the shift in pixels at its depth), up to the public
-        # code's 10 cm rule: a reading farther off is another surface (a silhouette's background, an
-        # occluder), not the point.
+        # its depth within ``same_surface_m``. One LK tracked keeps the public code's rule for a nearer
+        # reading (within 10 cm: the same surface, else an occluder), but a reading behind its prediction
+        # is the background beside a silhouette LK slid over unless within ``same_surface_m`` plus the
+        # 3D size of LK's correction (its shift in pixels at the point's depth: a move in depth as large
+        # as the sideways one).
         correction_m = np.linalg.norm(found - np.stack(guesses)[chosen, np.arange(n)], axis=1)
         with np.errstate(invalid="ignore"):
             correction_m *= np.where(z_pred > 0, z_pred, 0.0) / self.camera.fx
-        jump = np.where(
-            tracked & ~self.carried,
+            behind = z > z_pred
+        lk_jump = np.where(
+            behind,
             np.minimum(cfg.max_depth_jump_m, cfg.same_surface_m + np.nan_to_num(correction_m)),
-            cfg.same_surface_m,
+            cfg.max_depth_jump_m,
         )
+        jump = np.where(tracked & ~self.carried, lk_jump, cfg.same_surface_m)
         with np.errstate(invalid="ignore"):
             seen = candidate & np.isfinite(z) & (np.abs(z - z_pred) <= jump)
             seen &= self.camera.in_image(found, cfg.margin_px)
-        p_cam = self.camera.unproject(np.where(seen[:, None], found, 0.0), np.where(seen, z, 0.0))
-        observed = transform_points(T_marker_cam, p_cam)
-        self.points = hold_last_valid(
-            np.stack([self.points, observed]), np.stack([np.ones_like(seen), seen])
-        )[1]
         lost_by = np.full(n, LOST_BY.index("depth_jump"))
         lost_by[candidate & ~np.isfinite(z)] = LOST_BY.index("no_depth")
         lost_by[~candidate] = LOST_BY.index("lk_lost")
@@ -352,6 +355,15 @@ class LiveFlow:
         with np.errstate(invalid="ignore"):
             lost_by[candidate & (np.abs(z - z_pred) <= jump) & ~seen] = LOST_BY.index("edge")
         lost_by[seen] = LOST_BY.index("seen")
+        p_cam = self.camera.unproject(np.where(seen[:, None], found, 0.0), np.where(seen, z, 0.0))
+        observed = transform_points(T_marker_cam, p_cam)
+        if T_delta is not None:
+            self._reacquire_carried(gray, depth, T_marker_cam, hypotheses[GRIPPER], seen, observed, found, z)
+            lost_by[seen] = LOST_BY.index("seen")
+            chosen[seen & self.carried] = GRIPPER
+        self.points = hold_last_valid(
+            np.stack([self.points, observed]), np.stack([np.ones_like(seen), seen])
+        )[1]
         self.lost_by, self.lk_rejects, self.depth_residual = lost_by, rejects, z - z_pred
         # An unseen point's estimate follows its chosen motion (a carried point is looked for where the
         # gripper took it); supports of a point that did not take their motion are on another body.
@@ -387,19 +399,58 @@ class LiveFlow:
         self._previous_gray = gray
         return np.concatenate([self.points, seen[:, None].astype(np.float64)], axis=1)
 
-    def _depth_at(self, depth: np.ndarray, uv_n2: np.ndarray, z_pred: np.ndarray) -> np.ndarray:
-        """The converter's robust depth ``(N,)`` at each pixel; where its window finds too few readings of
-        the centre's surface (a thin part, a silhouette), the same rule in ``thin_depth_window``, kept
-        only within ``same_surface_m`` of the predicted depth ``z_pred`` (at a silhouette the centre
-        pixel may be the background's)."""
+    def _reacquire_carried(
+        self,
+        gray: np.ndarray,
+        depth: np.ndarray,
+        T_marker_cam: np.ndarray,
+        carried_n3: np.ndarray,
+        seen: np.ndarray,
+        observed: np.ndarray,
+        found: np.ndarray,
+        z: np.ndarray,
+    ) -> None:
+        """Look again for the carried points not seen, where the carried object's own motion takes them.
+
+        The gripper's motion (``carried_n3``, each point moved with it) misses how the object slips and
+        turns in the grasp; the carried points seen this tick measure it: the median of their observed
+        minus gripper-moved positions. A lost carried point is looked for at its gripper-moved position
+        shifted by that, refined by LK from its template (at most ``max_correction_px``), and is seen
+        where the depth there is its predicted depth within ``same_surface_m``. The shift also moves the
+        estimate of a carried point still not seen. Updates ``seen``, ``observed``, ``found``, ``z`` and
+        ``carried_n3`` in place.
+        """
         cfg = self.config
-        z = robust_depth_at(depth[None], uv_n2[None], window=cfg.depth_window)[0]
-        thin = ~np.isfinite(z)
-        if thin.any() and cfg.thin_depth_window < cfg.depth_window:
-            z_thin = robust_depth_at(depth[None], uv_n2[thin][None], window=cfg.thin_depth_window)[0]
-            with np.errstate(invalid="ignore"):
-                z[thin] = np.where(np.abs(z_thin - z_pred[thin]) <= cfg.same_surface_m, z_thin, np.nan)
-        return z
+        ref = seen & self.carried
+        lost = np.flatnonzero(~seen & self.carried)
+        if not ref.any() or len(lost) == 0:
+            return
+        shift = np.median(observed[ref] - carried_n3[ref], axis=0)
+        carried_n3[lost] += shift
+        guess, z_pred = self.camera.project(
+            transform_points(invert_transform(T_marker_cam), carried_n3[lost])
+        )
+        uv = guess.copy()
+        for k, i in enumerate(lost):
+            if self.template_gray[i] is None or not np.all(np.isfinite(guess[k])):
+                continue
+            uv_k, ok = track_points(
+                self.template_gray[i], self.template_uv[i : i + 1], gray, guess[k : k + 1], cfg.lk
+            )
+            if ok[0] and np.linalg.norm(uv_k[0] - guess[k]) <= cfg.max_correction_px:
+                uv[k] = uv_k[0]
+        inside = self.camera.in_image(uv, cfg.margin_px) & (z_pred > 0)
+        z_new = np.full(len(lost), np.nan)
+        if inside.any():
+            z_new[inside] = robust_depth_at(depth[None], uv[inside][None], window=cfg.depth_window)[0]
+        with np.errstate(invalid="ignore"):
+            ok = inside & (np.abs(z_new - z_pred) <= cfg.same_surface_m)
+        if not ok.any():
+            return
+        idx = lost[ok]
+        p_cam = self.camera.unproject(uv[ok], z_new[ok])
+        observed[idx] = transform_points(T_marker_cam, p_cam)
+        seen[idx], found[idx], z[idx] = True, uv[ok], z_new[ok]
 
     def _support_motion(
         self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray, T_delta: np.ndarray | None
