@@ -12,13 +12,19 @@ Every tick, for each query point:
    and both camera poses (:func:`warp_to_view`), and LK refines the predicted pixel from the warped
    template to the live image, with a forward-backward check
    (:func:`~lerobot_egoavflow.perception.tracker.track_points`); a supported point may move at most
-   ``max_correction_px`` from its prediction. A point LK loses is looked for at its predicted pixel;
+   ``max_correction_px`` from its prediction. A point LK loses is looked for at its predicted pixel,
+   where the image must still correlate with its template, as it was or warped into the live view;
 4. the depth at the found pixel is read as the converter reads it (a robust window median,
    :func:`~lerobot_egoavflow.flow3d.robust_depth_at`) and unprojected into the marker frame;
-5. depth consistency (the public EgoAVFlow code's rule): a reading more than ``max_depth_jump_m`` (10 cm)
-   from the predicted depth is another surface, so the point is occluded (``same_surface_m`` for a
-   point found at its prediction alone);
-6. the last-valid rule of the converter (:func:`~lerobot_egoavflow.flow3d.hold_last_valid`): an unseen
+5. depth consistency (the public EgoAVFlow code's rule): a reading more than ``max_depth_jump_m``
+   (10 cm) nearer than the predicted depth is an occluder; one behind it by more than
+   ``same_surface_m`` plus the 3D size of LK's correction is the background beside a silhouette; in
+   both the point is not seen (``same_surface_m`` both ways for a point found at its prediction alone
+   or carried);
+6. a carried point not seen is looked for again where the object's own motion takes it: the gripper's
+   motion shifted by how the carried points seen this tick moved against it (the object slipping in
+   the grasp), refined by LK and checked by depth (``_reacquire_carried``);
+7. the last-valid rule of the converter (:func:`~lerobot_egoavflow.flow3d.hold_last_valid`): an unseen
    point keeps its last observed position in the marker frame, with indicator 0.
 
 A point that has no image of its own yet (occluded when tracking started) is found by depth alone: it
@@ -39,11 +45,17 @@ from lerobot_egoavflow.flow3d import DEFAULT_DEPTH_WINDOW, hold_last_valid, robu
 from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
 
-from .tracker import LKConfig, to_gray, track_points
+from .tracker import LKConfig, to_gray, track_points, track_points_fb
 
 # A point's motion hypotheses between ticks, in this order (``LiveFlow.hypothesis``).
 MOTIONS = ("supports", "static", "gripper")
 GRIPPER = MOTIONS.index("gripper")
+# Why a point was not seen in the last tick (``LiveFlow.lost_by``; "seen" when it was): no hypothesis
+# projects into the image; LK rejected every attempt and its predicted pixel did not match its template;
+# no depth at the pixel found; the depth there is another surface's; the pixel found is at the border.
+LOST_BY = ("seen", "out_of_view", "lk_lost", "no_depth", "depth_jump", "edge")
+# Which rules rejected a point's LK attempts in the last tick (``LiveFlow.lk_rejects``, bits).
+LK_STATUS, LK_FB, LK_CORRECTION, LOW_NCC = 1, 2, 4, 8
 
 
 @dataclass(frozen=True)
@@ -148,6 +160,11 @@ class LiveFlow:
         self.tracked = np.zeros(n, dtype=bool)  # ... by LK (else found at its predicted pixel)
         self.hypothesis = np.zeros(n, dtype=np.int64)  # the motion hypothesis each point took (MOTIONS)
         self.carried = np.zeros(n, dtype=bool)  # near the closed gripper and moving with it
+        # Diagnostics of the last tick: why each point was not seen (LOST_BY index), which rules rejected
+        # its LK attempts (LK_* bits), and its measured minus predicted depth (m, NaN without a reading).
+        self.lost_by = np.zeros(n, dtype=np.int64)
+        self.lk_rejects = np.zeros(n, dtype=np.int64)
+        self.depth_residual = np.full(n, np.nan)
         self._gripper_was_closed = False
         self.template_gray: list[np.ndarray | None] = [None] * n  # the last image each point was seen in
         self.template_depth: list[np.ndarray | None] = [None] * n  # ... its depth image
@@ -231,6 +248,9 @@ class LiveFlow:
         found = np.full((n, 2), np.nan)
         chosen = np.zeros(n, dtype=np.int64)
         tracked = np.zeros(n, dtype=bool)
+        rejects = np.zeros(n, dtype=np.int64)
+        warped_of: dict[int, np.ndarray] = {}  # each template warped into the live view, by id
+        in_view_any = np.zeros(n, dtype=bool)
         for template in {id(t): t for t in self.template_gray if t is not None}.values():
             idx = np.flatnonzero(np.array([t is template for t in self.template_gray]))
             # The template as it was (the point's own motion) and, where asked, warped into the live
@@ -247,19 +267,25 @@ class LiveFlow:
                     self.camera,
                 )
                 sources.append((warped, uv_static[idx]))
+                warped_of[id(template)] = warped
             for h, (guess, z_pred) in enumerate(zip(guesses, depths, strict=True)):
                 in_view = self.camera.in_image(guess[idx], cfg.margin_px) & (z_pred[idx] > 0)
+                # carried: the gripper's motion only
+                in_view &= self.carried[idx] == (h == GRIPPER)
+                in_view_any[idx] |= in_view
                 for source, source_uv in sources:
-                    uv, ok = track_points(source, source_uv, gray, guess[idx], cfg.lk)
-                    ok &= in_view & (
-                        self.carried[idx] == (h == GRIPPER)
-                    )  # carried: the gripper's motion only
+                    uv, status, fb = track_points_fb(source, source_uv, gray, guess[idx], cfg.lk)
+                    ok = status & (fb <= cfg.lk.fb_max_px) & in_view
+                    rejects[idx] |= np.where(in_view & ~status, LK_STATUS, 0)
+                    rejects[idx] |= np.where(in_view & status & (fb > cfg.lk.fb_max_px), LK_FB, 0)
                     # Where the supports predict the point, LK only refines: a larger jump is LK sliding
                     # along a silhouette or onto the texture's next period.
                     jump_px = np.linalg.norm(uv - guess[idx], axis=1)
                     # The same for a carried point and the gripper's motion.
                     predicted = supported[idx] if h == 0 else self.carried[idx] & (h == GRIPPER)
-                    ok &= ~(predicted & (jump_px > cfg.max_correction_px))
+                    too_far = predicted & (jump_px > cfg.max_correction_px)
+                    rejects[idx] |= np.where(ok & too_far, LK_CORRECTION, 0)
+                    ok &= ~too_far
                     score = np.where(ok, patch_ncc(source, source_uv, gray, uv, cfg.patch_px), -np.inf)
                     if h == GRIPPER:  # the prior of a point near the closed gripper: it moves with it
                         score = score + cfg.carried_prior_ncc * self.carried[idx]
@@ -274,6 +300,7 @@ class LiveFlow:
                     continue
                 if self.carried[i] != (h == GRIPPER):
                     continue
+                in_view_any[i] = True
                 if self.template_gray[i] is None or self.carried[i]:
                     found[i], chosen[i] = guess[i], h
                     break
@@ -282,8 +309,19 @@ class LiveFlow:
                 score = patch_ncc(
                     self.template_gray[i], self.template_uv[i : i + 1], gray, guess[i : i + 1], cfg.patch_px
                 )[0]
+                if id(self.template_gray[i]) in warped_of:  # ... or its template seen from the live view
+                    warped_score = patch_ncc(
+                        warped_of[id(self.template_gray[i])],
+                        uv_static[i : i + 1],
+                        gray,
+                        guess[i : i + 1],
+                        cfg.patch_px,
+                    )[0]
+                    score = max(score, warped_score)
                 if score >= cfg.min_ncc and score > best[i]:
                     best[i], found[i], chosen[i] = score, guess[i], h
+                elif score < cfg.min_ncc:
+                    rejects[i] |= LOW_NCC
         candidate = np.all(np.isfinite(found), axis=1)
         # A point found nowhere keeps moving as it last did (a carried point stays with the gripper).
         chosen = np.where(candidate, chosen, np.minimum(self.hypothesis, len(hypotheses) - 1))
@@ -291,17 +329,42 @@ class LiveFlow:
         z = np.full(n, np.nan)
         if candidate.any():
             z[candidate] = robust_depth_at(depth[None], found[candidate][None], window=cfg.depth_window)[0]
-        # The public code's 10 cm rule for a point LK found from a motion it had to guess; a point found
-        # at its prediction alone, or carried (the gripper's motion is known), must match its depth closely.
-        jump = np.where(tracked & ~self.carried, cfg.max_depth_jump_m, cfg.same_surface_m)
+        # A point found at its prediction alone, or carried (the gripper's motion is known), must match
+        # its depth within ``same_surface_m``. One LK tracked keeps the public code's rule for a nearer
+        # reading (within 10 cm: the same surface, else an occluder), but a reading behind its prediction
+        # is the background beside a silhouette LK slid over unless within ``same_surface_m`` plus the
+        # 3D size of LK's correction (its shift in pixels at the point's depth: a move in depth as large
+        # as the sideways one).
+        correction_m = np.linalg.norm(found - np.stack(guesses)[chosen, np.arange(n)], axis=1)
+        with np.errstate(invalid="ignore"):
+            correction_m *= np.where(z_pred > 0, z_pred, 0.0) / self.camera.fx
+            behind = z > z_pred
+        lk_jump = np.where(
+            behind,
+            np.minimum(cfg.max_depth_jump_m, cfg.same_surface_m + np.nan_to_num(correction_m)),
+            cfg.max_depth_jump_m,
+        )
+        jump = np.where(tracked & ~self.carried, lk_jump, cfg.same_surface_m)
         with np.errstate(invalid="ignore"):
             seen = candidate & np.isfinite(z) & (np.abs(z - z_pred) <= jump)
             seen &= self.camera.in_image(found, cfg.margin_px)
+        lost_by = np.full(n, LOST_BY.index("depth_jump"))
+        lost_by[candidate & ~np.isfinite(z)] = LOST_BY.index("no_depth")
+        lost_by[~candidate] = LOST_BY.index("lk_lost")
+        lost_by[~candidate & ~in_view_any] = LOST_BY.index("out_of_view")
+        with np.errstate(invalid="ignore"):
+            lost_by[candidate & (np.abs(z - z_pred) <= jump) & ~seen] = LOST_BY.index("edge")
+        lost_by[seen] = LOST_BY.index("seen")
         p_cam = self.camera.unproject(np.where(seen[:, None], found, 0.0), np.where(seen, z, 0.0))
         observed = transform_points(T_marker_cam, p_cam)
+        if T_delta is not None:
+            self._reacquire_carried(gray, depth, T_marker_cam, hypotheses[GRIPPER], seen, observed, found, z)
+            lost_by[seen] = LOST_BY.index("seen")
+            chosen[seen & self.carried] = GRIPPER
         self.points = hold_last_valid(
             np.stack([self.points, observed]), np.stack([np.ones_like(seen), seen])
         )[1]
+        self.lost_by, self.lk_rejects, self.depth_residual = lost_by, rejects, z - z_pred
         # An unseen point's estimate follows its chosen motion (a carried point is looked for where the
         # gripper took it); supports of a point that did not take their motion are on another body.
         self._estimate = np.where(seen[:, None], observed, np.stack(hypotheses)[chosen, np.arange(n)])
@@ -335,6 +398,59 @@ class LiveFlow:
         self._seed_supports(gray, depth, T_marker_cam)
         self._previous_gray = gray
         return np.concatenate([self.points, seen[:, None].astype(np.float64)], axis=1)
+
+    def _reacquire_carried(
+        self,
+        gray: np.ndarray,
+        depth: np.ndarray,
+        T_marker_cam: np.ndarray,
+        carried_n3: np.ndarray,
+        seen: np.ndarray,
+        observed: np.ndarray,
+        found: np.ndarray,
+        z: np.ndarray,
+    ) -> None:
+        """Look again for the carried points not seen, where the carried object's own motion takes them.
+
+        The gripper's motion (``carried_n3``, each point moved with it) misses how the object slips and
+        turns in the grasp; the carried points seen this tick measure it: the median of their observed
+        minus gripper-moved positions. A lost carried point is looked for at its gripper-moved position
+        shifted by that, refined by LK from its template (at most ``max_correction_px``), and is seen
+        where the depth there is its predicted depth within ``same_surface_m``. The shift also moves the
+        estimate of a carried point still not seen. Updates ``seen``, ``observed``, ``found``, ``z`` and
+        ``carried_n3`` in place.
+        """
+        cfg = self.config
+        ref = seen & self.carried
+        lost = np.flatnonzero(~seen & self.carried)
+        if not ref.any() or len(lost) == 0:
+            return
+        shift = np.median(observed[ref] - carried_n3[ref], axis=0)
+        carried_n3[lost] += shift
+        guess, z_pred = self.camera.project(
+            transform_points(invert_transform(T_marker_cam), carried_n3[lost])
+        )
+        uv = guess.copy()
+        for k, i in enumerate(lost):
+            if self.template_gray[i] is None or not np.all(np.isfinite(guess[k])):
+                continue
+            uv_k, ok = track_points(
+                self.template_gray[i], self.template_uv[i : i + 1], gray, guess[k : k + 1], cfg.lk
+            )
+            if ok[0] and np.linalg.norm(uv_k[0] - guess[k]) <= cfg.max_correction_px:
+                uv[k] = uv_k[0]
+        inside = self.camera.in_image(uv, cfg.margin_px) & (z_pred > 0)
+        z_new = np.full(len(lost), np.nan)
+        if inside.any():
+            z_new[inside] = robust_depth_at(depth[None], uv[inside][None], window=cfg.depth_window)[0]
+        with np.errstate(invalid="ignore"):
+            ok = inside & (np.abs(z_new - z_pred) <= cfg.same_surface_m)
+        if not ok.any():
+            return
+        idx = lost[ok]
+        p_cam = self.camera.unproject(uv[ok], z_new[ok])
+        observed[idx] = transform_points(T_marker_cam, p_cam)
+        seen[idx], found[idx], z[idx] = True, uv[ok], z_new[ok]
 
     def _support_motion(
         self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray, T_delta: np.ndarray | None
