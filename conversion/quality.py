@@ -253,7 +253,7 @@ def _photometric_change(
     uv_tn2: np.ndarray,
     vis_tn: np.ndarray,
     min_gradient: float,
-) -> tuple[float, float, int]:
+) -> tuple[float, float, int, float, int]:
     """Median absolute grey-level change of the tracked points from frame ``t`` to ``t + 1`` (for ``t``
     in ``frames``, the rows of ``gray_thw`` holding frames ``t`` and ``t + 1``), the same at the
     points' frame-``t`` pixels held still, and the samples used; then the median change and the
