@@ -233,6 +233,32 @@ def test_folders_made_before_pi_vs_output_was_a_setting_resume_as_x0(tmp_path):
         BenchmarkConfig(view_prediction_type="v_prediction")
 
 
+def test_compiled_training_reaches_the_policy_and_resumes_an_eager_folder(tmp_path):
+    """``--compile-training`` becomes the policy's ``compile_training``; it changes no learned result,
+    so a folder trained eagerly resumes with it, while a setting that does change it is refused."""
+    import draccus
+    from lerobot_egoavflow.policies.egoavflow import EgoAVFlowConfig
+
+    from lerobot_egoavflow.experiments.benchmark.config import BenchmarkConfig, check_config
+    from lerobot_egoavflow.experiments.benchmark.stages import egoavflow_train_command
+
+    def policy_config(config: BenchmarkConfig) -> EgoAVFlowConfig:
+        cmd = egoavflow_train_command(TASK, tmp_path / "ds", tmp_path / "train", config, 100, 100)
+        args = [a.replace("--policy.", "--") for a in cmd if a.startswith("--policy.")]
+        return draccus.parse(EgoAVFlowConfig, args=[a for a in args if not a.startswith("--type=")])
+
+    eager = BenchmarkConfig(tasks=(TASK,), preset="small", hidden_dim=128, num_heads=8, device="cpu")
+    compiled = BenchmarkConfig(**{**eager.__dict__, "compile_training": True})
+    assert policy_config(compiled).compile_training and not policy_config(eager).compile_training
+    assert policy_config(compiled).hidden_dim == 128 and policy_config(compiled).num_heads == 8
+
+    out = tmp_path / "results"
+    check_config(out, eager)
+    check_config(out, compiled)
+    with pytest.raises(ValueError, match="hidden_dim: saved 128, now 64"):
+        check_config(out, BenchmarkConfig(**{**eager.__dict__, "hidden_dim": 64}))
+
+
 # ---------------------------------------------------------------------------------------------- records
 def test_records_without_a_version_read_as_the_current_format(tmp_path):
     raw = [json.loads(line) for line in (V1_RECORDS / "egoavflow.jsonl").read_text().splitlines()]

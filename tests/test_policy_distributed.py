@@ -1,6 +1,7 @@
 """Multi-process training through LeRobot's own path: ``accelerate launch --multi_gpu --num_processes 2
-lerobot-train --policy.type=egoavflow --policy.device=cpu`` against one process at twice the batch, and a
-two-process checkpoint resumed by one process.
+lerobot-train --policy.type=egoavflow --policy.device=cpu`` against one process at twice the batch, a
+two-process checkpoint resumed by one process, and the compiled loss (``compile_training``) under DDP
+against the eager two-process run.
 
 accelerate's ``--cpu`` flag selects its single-process launcher (several CPU processes need MPI); the
 ``--multi_gpu`` launcher starts the processes with torchrun and ``lerobot-train`` builds its Accelerator
@@ -106,3 +107,33 @@ def test_two_processes_follow_one_process_at_twice_the_batch_and_resume_in_one(t
     assert resumed[STEPS + 1] < 1.5 * two_l[-3:].mean()  # continues from the trained weights
     final = two / "checkpoints" / f"{STEPS + 2:06d}" / "training_state" / "training_step.json"
     assert json.loads(final.read_text())["step"] == STEPS + 2
+
+
+def test_the_compiled_loss_under_ddp_follows_the_eager_ddp_curve(tmp_path):
+    """``--policy.compile_training=true`` with two processes: each rank compiles its own graph and DDP
+    reduces the gradients after the compiled backward; the logged losses equal the eager two-process
+    run's at every step (the same samples, noise and weights; the log keeps three decimals)."""
+    root = tmp_path / "dataset"
+    make_policy_dataset(root, n_episodes=2, n_frames=30)
+    launch = [
+        str(BIN / "accelerate"),
+        "launch",
+        "--multi_gpu",
+        "--num_processes=2",
+        "--num_machines=1",
+        "--mixed_precision=no",
+        "--dynamo_backend=no",
+        str(BIN / "lerobot-train"),
+    ]
+    eager = _losses(_run([*launch, *_train_args(root, tmp_path / "eager", batch_size=4)], tmp_path))
+    compiled_args = [
+        *_train_args(root, tmp_path / "compiled", batch_size=4),
+        "--policy.compile_training=true",
+    ]
+    compiled = _losses(_run([*launch, *compiled_args], tmp_path))
+    print("loss per step, eager:   ", [eager[s] for s in sorted(eager)])
+    print("loss per step, compiled:", [compiled[s] for s in sorted(compiled)])
+    assert sorted(eager) == sorted(compiled) == list(range(1, STEPS + 1))
+    assert all(abs(eager[s] - compiled[s]) <= 2e-3 for s in eager), (eager, compiled)
+    config = tmp_path / "compiled" / "checkpoints" / f"{STEPS:06d}" / "pretrained_model" / "config.json"
+    assert json.loads(config.read_text())["compile_training"] is True

@@ -88,6 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help=f"training steps (default {d.train_steps})")
     p.add_argument("--batch-size", type=int, help=f"training batch size (default {d.batch_size})")
     p.add_argument("--num-workers", type=int, help=f"data loader workers (default {d.num_workers})")
+    p.add_argument(
+        "--compile-training",
+        action="store_true",
+        default=None,
+        help="train EgoAVFlow with its loss compiled by torch.compile (same loss; the first step "
+        "compiles for minutes on a CPU)",
+    )
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="default auto")
     p.add_argument(
         "--episodes", type=int, help=f"evaluation episodes per task and method (default {d.n_episodes})"
@@ -151,6 +158,7 @@ def config_from_args(args: argparse.Namespace) -> BenchmarkConfig:
         "train_steps": args.steps,
         "batch_size": args.batch_size,
         "num_workers": args.num_workers,
+        "compile_training": args.compile_training,
         "device": args.device,
         "n_episodes": args.episodes,
         "episode_length": args.episode_length,

@@ -58,6 +58,9 @@ class BenchmarkConfig:
     train_steps: int = 30_000  # lerobot-train steps
     batch_size: int = 128  # lerobot-train batch size (public code: 128)
     num_workers: int = 4  # lerobot-train data loader workers
+    # EgoAVFlow's loss compiled by torch.compile (the policy's compile_training: the same loss and
+    # gradients; docs/policy.md "Step counts" has the steps it buys).
+    compile_training: bool = False
     train_seed: int = 0  # lerobot-train seed
     device: str = "auto"  # "auto" (cuda if available), "cpu" or "cuda", for training and evaluation
     # The robot-policy baselines (LeRobot's diffusion policy through lerobot-train; the rest as above):
@@ -206,9 +209,18 @@ def check_config(out: Path, config: BenchmarkConfig) -> None:
     defaults = BenchmarkConfig().to_dict()  # a setting added since the folder was made has its default
     if path.exists():
         saved = json.loads(path.read_text())
-        # Evaluation sizes may grow on resume (more episodes, more tasks) and evaluation variants have
-        # folders of their own; everything else must match.
-        growable = {"n_episodes", "tasks", "methods", "device", "num_workers", *EVALUATION_VARIANT_FIELDS}
+        # Evaluation sizes may grow on resume (more episodes, more tasks), evaluation variants have
+        # folders of their own, and how fast a step runs (device, loader workers, the compiled loss)
+        # does not change what is learned; everything else must match.
+        growable = {
+            "n_episodes",
+            "tasks",
+            "methods",
+            "device",
+            "num_workers",
+            "compile_training",
+            *EVALUATION_VARIANT_FIELDS,
+        }
         # Folders made before pi_v's output was a setting, or while its default was "the policy's
         # prediction_type", trained pi_v with x0.
         if saved.get("view_prediction_type") is None:

@@ -138,6 +138,33 @@ def _run_train_args(config: BenchmarkConfig, steps: int, save_freq: int) -> list
     ]
 
 
+def egoavflow_train_command(
+    task: str, dataset: Path, train_dir: Path, config: BenchmarkConfig, steps: int, save_freq: int
+) -> list[str]:
+    """The ``lerobot-train --policy.type=egoavflow`` command line of a task's training stage."""
+    cmd = [
+        console_script("lerobot-train"),
+        "--policy.type=egoavflow",
+        f"--policy.preset={config.preset}",
+        f"--policy.device={config.resolved_device()}",
+        "--policy.push_to_hub=false",
+        f"--dataset.repo_id=egoavflow/sim_{task}",
+        f"--dataset.root={dataset}",
+        f"--output_dir={train_dir}",
+        *_run_train_args(config, steps, save_freq),
+    ]
+    if config.hidden_dim is not None:
+        cmd.append(f"--policy.hidden_dim={config.hidden_dim}")
+    if config.num_heads is not None:
+        cmd.append(f"--policy.num_heads={config.num_heads}")
+    if config.relative_actions:
+        cmd.append("--policy.relative_actions=true")
+    cmd.append(f"--policy.view_prediction_type={config.view_prediction_type}")
+    if config.compile_training:
+        cmd.append("--policy.compile_training=true")
+    return cmd
+
+
 def _last_step(train_dir: Path) -> int:
     """The training step of lerobot-train's last checkpoint in ``train_dir`` (0 before the first)."""
     return lerobot_compat.last_training_step(train_dir)
@@ -169,24 +196,7 @@ def stage_train(task: str, task_dir: Path, dataset: Path, config: BenchmarkConfi
         )
     else:
         shutil.rmtree(train_dir, ignore_errors=True)  # started but no checkpoint yet: start again
-        cmd = [
-            console_script("lerobot-train"),
-            "--policy.type=egoavflow",
-            f"--policy.preset={config.preset}",
-            f"--policy.device={config.resolved_device()}",
-            "--policy.push_to_hub=false",
-            f"--dataset.repo_id=egoavflow/sim_{task}",
-            f"--dataset.root={dataset}",
-            f"--output_dir={train_dir}",
-            *_run_train_args(config, steps, save_freq),
-        ]
-        if config.hidden_dim is not None:
-            cmd.append(f"--policy.hidden_dim={config.hidden_dim}")
-        if config.num_heads is not None:
-            cmd.append(f"--policy.num_heads={config.num_heads}")
-        if config.relative_actions:
-            cmd.append("--policy.relative_actions=true")
-        cmd.append(f"--policy.view_prediction_type={config.view_prediction_type}")
+        cmd = egoavflow_train_command(task, dataset, train_dir, config, steps, save_freq)
         run_logged(cmd, log, append=True)
     if _last_step(train_dir) < steps:
         raise RuntimeError(f"{log}: lerobot-train stopped at step {_last_step(train_dir)} of {steps}")
