@@ -216,15 +216,30 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=40)
     parser.add_argument("--size", type=int, nargs=2, default=(240, 320), metavar=("H", "W"))
     parser.add_argument("--set", nargs="*", default=[], help="LiveFlowConfig overrides, name=value")
+    parser.add_argument(
+        "--baseline",
+        nargs="*",
+        default=None,
+        help="also run these overrides of the configuration under test on the same seeds first and print "
+        "their agreement, error and LiveFlow.step time beside it (e.g. nearest_surface=False)",
+    )
     parser.add_argument("--per-step", action="store_true")
     args = parser.parse_args()
-    config = None
-    if args.set:
-        kw = {}
-        for item in args.set:
-            k, v = item.split("=")
-            kw[k] = type(getattr(LiveFlowConfig(), k))(eval(v)) if k != "lk" else v
-        config = replace(LiveFlowConfig(), **kw)
+    config = _config(args.set)
+    if args.baseline is not None:
+        base = replace(config or LiveFlowConfig(), **_overrides(args.baseline))
+        base_rows = [
+            r for seed in args.seeds for r in run_episode(args.task, seed, args.steps, tuple(args.size), base)
+        ]
+        s = summarise(base_rows)
+        print(
+            "baseline", " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items())
+        )
+        base_ms = _step_ms(base_rows)
+        print(
+            f"baseline LiveFlow.step: median {np.median(base_ms):.1f} ms, "
+            f"90th percentile {np.percentile(base_ms, 90):.1f} ms"
+        )
     all_rows, all_misses = [], []
     for seed in args.seeds:
         rows = run_episode(args.task, seed, args.steps, tuple(args.size), config)
@@ -256,12 +271,35 @@ def main() -> None:
     s = summarise(all_rows)
     print("all", " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()))
     print_breakdown(all_misses, sum(len(r["visible"]) for r in all_rows))
-    step_ms = np.array([r["step_s"] for r in all_rows]) * 1e3
-    step_ms = step_ms[np.isfinite(step_ms)]
+    step_ms = _step_ms(all_rows)
     print(
         f"LiveFlow.step: median {np.median(step_ms):.1f} ms, "
         f"90th percentile {np.percentile(step_ms, 90):.1f} ms per tick"
     )
+    if args.baseline is not None:
+        print(
+            "LiveFlow.step against the baseline (same run): "
+            f"median x{np.median(step_ms) / np.median(base_ms):.2f}, "
+            f"90th percentile x{np.percentile(step_ms, 90) / np.percentile(base_ms, 90):.2f}"
+        )
+
+
+def _overrides(items: list[str]) -> dict:
+    """``name=value`` strings as LiveFlowConfig keyword arguments."""
+    kw = {}
+    for item in items:
+        k, v = item.split("=")
+        kw[k] = type(getattr(LiveFlowConfig(), k))(eval(v)) if k != "lk" else v
+    return kw
+
+
+def _config(items: list[str]) -> LiveFlowConfig | None:
+    return replace(LiveFlowConfig(), **_overrides(items)) if items else None
+
+
+def _step_ms(rows: list[dict]) -> np.ndarray:
+    step_ms = np.array([r["step_s"] for r in rows]) * 1e3
+    return step_ms[np.isfinite(step_ms)]
 
 
 if __name__ == "__main__":

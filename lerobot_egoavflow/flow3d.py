@@ -39,6 +39,7 @@ def robust_depth_at(
     min_valid_fraction: float = DEFAULT_MIN_VALID_FRACTION,
     same_surface_m: float = DEFAULT_SAME_SURFACE_M,
     depth_scale: float = 1.0,
+    surface: str = "centre",
 ) -> np.ndarray:
     """Median depth in a ``window x window`` patch around each pixel, NaN where unreliable.
 
@@ -47,6 +48,9 @@ def robust_depth_at(
     has no reading) count, so a patch straddling an occluding edge measures the tracked surface, not
     its neighbour. A reading needs ``min_valid_fraction`` of the patch and the centre inside the image.
     The median of a patch on a planar surface equals its centre value, while it rejects noise and holes.
+    ``surface="nearest"`` measures the patch's nearest surface instead (the readings within
+    ``same_surface_m`` of its nearest reading): a thin part or a silhouette whose centre pixel reads the
+    background behind it.
 
     Args:
         depth_thw: depth images ``(T, H, W)``, ``depth_scale`` metres per unit: metres (1.0), or the
@@ -58,6 +62,8 @@ def robust_depth_at(
     """
     if window < 1 or window % 2 == 0:
         raise ValueError(f"window must be a positive odd number, got {window}")
+    if surface not in ("centre", "nearest"):
+        raise ValueError(f"surface must be 'centre' or 'nearest', got {surface!r}")
     depth = np.asarray(depth_thw)
     uv = np.asarray(uv_tk2, dtype=np.float64)
     T, H, W = depth.shape
@@ -88,7 +94,10 @@ def robust_depth_at(
     centre = patch[..., (window * window) // 2]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN patches: no reading at all
-        ref = np.where(np.isfinite(centre), centre, np.nanmedian(patch, axis=-1))
+        if surface == "nearest":
+            ref = np.nanmin(patch, axis=-1)
+        else:
+            ref = np.where(np.isfinite(centre), centre, np.nanmedian(patch, axis=-1))
         same_surface = np.abs(patch - ref[..., None]) <= same_surface_m
         value = np.nanmedian(np.where(same_surface, patch, np.nan), axis=-1)
     enough = same_surface.sum(-1) >= max(1, int(np.ceil(min_valid_fraction * window * window)))

@@ -160,3 +160,21 @@ def test_flow_to_frame_holds_points_fixed_in_the_target_frame():
     # Held in the camera frame instead, the hidden frames would move with the camera:
     naive = transform_points(T_marker_cam, flow_cam[..., :3])
     assert np.linalg.norm(naive[3, 0] - p_marker) > 0.01
+
+
+def test_robust_depth_on_the_nearest_surface_reads_a_thin_part_beside_the_background():
+    """A bar 2 px wide at 0.5 m in front of a wall at 0.9 m: a window centred on the wall beside it reads
+    the wall with the centre rule and the bar with ``surface="nearest"``; a window the bar does not reach
+    reads the wall both ways, and a bar pixel too few for ``min_valid_fraction`` reads nothing."""
+    depth = np.full((1, 30, 30), 0.9)
+    depth[0, :, 14:16] = 0.5 + 0.001 * np.arange(30)[:, None]  # the bar, slightly sloped
+    uv = np.array([[[17.0, 10.0], [25.0, 10.0]]])
+    centre = robust_depth_at(depth, uv, window=5, min_valid_fraction=0.12)
+    nearest = robust_depth_at(depth, uv, window=5, min_valid_fraction=0.12, surface="nearest")
+    assert centre[0, 0] == pytest.approx(0.9) and centre[0, 1] == pytest.approx(0.9)
+    assert nearest[0, 0] == pytest.approx(0.5 + 0.001 * 10, abs=1.5e-3)  # the bar's rows 8-12
+    assert nearest[0, 1] == pytest.approx(0.9)
+    # one column of the bar in the window (5 of 25 pixels) is below a 0.3 share: no reading
+    assert np.isnan(robust_depth_at(depth, uv[:, :1], window=5, surface="nearest")[0, 0])
+    with pytest.raises(ValueError, match="surface"):
+        robust_depth_at(depth, uv, surface="median")

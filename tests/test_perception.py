@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from lerobot_egoavflow.geometry.camera import D435_COLOR
 from lerobot_egoavflow.geometry.se3 import transform_points
-from lerobot_egoavflow.perception.live_flow import MOTIONS, LiveFlow
+from lerobot_egoavflow.perception.live_flow import MOTIONS, LiveFlow, LiveFlowConfig
 from lerobot_egoavflow.perception.query_points import (
     QueryPointError,
     load_query_pixels,
@@ -74,6 +74,28 @@ def test_depth_consistency_marks_a_nearer_surface_occluded():
     out = flow.step(rgb, bump, T_marker_cam)
     assert out[:, 3].tolist() == [1.0, 1.0]
     assert out[1, 2] == pytest.approx(0.57, abs=1e-6)
+
+
+def test_a_point_at_a_silhouette_is_measured_on_the_nearest_surface_of_its_depth_window():
+    """The plane behind the second point drops away from its pixel's column on (a silhouette: its
+    window's centre reads the background 30 cm behind it): the point is still seen, at its own depth,
+    read on the two columns of its surface in the window; without the nearest-surface rule it is lost,
+    and a nearer surface beside the background (another body) does not make it seen."""
+    rgb = np.repeat(_texture()[..., None], 3, axis=-1)
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    T_marker_cam = np.eye(4)
+    uv = np.array([[100.0, 80.0], [220.0, 160.0]])
+    silhouette = depth.copy()
+    silhouette[:, 220:] = 0.9
+    beside = silhouette.copy()
+    beside[:, 200:220] = 0.45
+    for config, want in ((LiveFlowConfig(), 1.0), (LiveFlowConfig(nearest_surface=False), 0.0)):
+        flow = LiveFlow.from_pixels(CAMERA, uv, rgb, depth, T_marker_cam, config)
+        out = flow.step(rgb, silhouette, T_marker_cam)
+        assert out[:, 3].tolist() == [1.0, want]
+        np.testing.assert_allclose(out[1, :3], CAMERA.unproject(uv[1], 0.6), atol=1e-6)
+    out = LiveFlow.from_pixels(CAMERA, uv, rgb, depth, T_marker_cam).step(rgb, beside, T_marker_cam)
+    assert out[:, 3].tolist() == [1.0, 0.0]
 
 
 def test_live_flow_follows_a_known_camera_motion():
@@ -313,3 +335,48 @@ def test_arm_mask_matches_the_rendered_arms_and_keeps_them_out_of_the_scene_mesh
 
     assert on_arms(unmasked.mesh()) > 0.01
     assert on_arms(masked.mesh()) < 0.2 * on_arms(unmasked.mesh())
+
+
+def test_a_lost_carried_point_is_found_again_where_the_objects_rigid_pose_puts_it():
+    """Four points on a textured plane carried by the closed gripper (3 cm per tick), the plane turning
+    4 degrees a tick in the grasp: the fourth point, hidden for a tick, is found again on the next where
+    the rigid pose fitted to the other three puts it, within 2 mm. Without that rule it is found at its
+    gripper-moved pixel by depth alone (the plane is there too), more than 5 mm from where it is."""
+    tex = cv2.resize(_texture(480, 640), (CAMERA.width, CAMERA.height))
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    cam = np.eye(4)
+    centre = np.array([160.0, 120.0])
+    uv0 = centre + np.array([[-25.0, -25.0], [25.0, -25.0], [-25.0, 25.0], [25.0, 25.0]])
+
+    def moved(k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The image and the points' pixels after ``k`` ticks."""
+        M = cv2.getRotationMatrix2D((float(centre[0]), float(centre[1])), 4.0 * k, 1.0)
+        M[0, 2] += CAMERA.fx * 0.03 * k / 0.6
+        image = cv2.warpAffine(tex, M, tex.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        return image, uv0 @ M[:, :2].T + M[:, 2]
+
+    def gripper(k: int) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = CAMERA.unproject(centre, 0.6) + np.array([0.03 * k, 0.03, 0.0])
+        return T
+
+    for config, rigid in ((LiveFlowConfig(), True), (LiveFlowConfig(rigid_reacquire=False), False)):
+        flow = LiveFlow.from_pixels(CAMERA, uv0, tex, depth, cam, config)
+        flow.step(tex, depth, cam, gripper(0))  # the gripper closes ...
+        flow.step(tex, depth, cam, gripper(0))  # ... and its neighbours are carried
+        assert flow.carried.all()
+        image, uv = moved(1)
+        out = flow.step(image, depth, cam, gripper(1))
+        assert out[:, 3].all()
+        image, uv = moved(2)
+        hidden = depth.copy()
+        u, v = np.rint(uv[3]).astype(int)
+        hidden[v - 12 : v + 13, u - 12 : u + 13] = 0.45  # a nearer surface over the fourth point
+        out = flow.step(image, hidden, cam, gripper(2))
+        assert out[:, 3].tolist() == [1.0, 1.0, 1.0, 0.0]
+        image, uv = moved(3)
+        out = flow.step(image, depth, cam, gripper(3))
+        assert out[:, 3].all()
+        np.testing.assert_allclose(out[:3, :3], CAMERA.unproject(uv[:3], np.full(3, 0.6)), atol=2e-3)
+        error = np.linalg.norm(out[3, :3] - CAMERA.unproject(uv[3], 0.6))
+        assert error < 2e-3 if rigid else error > 5e-3

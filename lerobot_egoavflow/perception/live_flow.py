@@ -20,10 +20,16 @@ Every tick, for each query point:
    (10 cm) nearer than the predicted depth is an occluder; one behind it by more than
    ``same_surface_m`` plus the 3D size of LK's correction is the background beside a silhouette; in
    both the point is not seen (``same_surface_m`` both ways for a point found at its prediction alone
-   or carried);
-6. a carried point not seen is looked for again where the object's own motion takes it: the gripper's
-   motion shifted by how the carried points seen this tick moved against it (the object slipping in
-   the grasp), refined by LK and checked by depth (``_reacquire_carried``);
+   or carried). A point whose image matched its template (LK's checks, or the correlation at its
+   predicted pixel) but whose window centre reads nothing or the background behind it (a thin part, a
+   silhouette) is measured on the window's nearest surface instead, and seen where that surface is at
+   its predicted depth within ``same_surface_m`` (``nearest_surface``);
+6. a carried point not seen is looked for again where the object's own motion takes it: the rigid pose
+   of the object fitted to the carried points LK tracked this tick and to the points' layout when
+   tracking started (``rigid_reacquire``), else the gripper's motion shifted by how those points moved
+   against it (the object slipping and turning in the grasp), refined by LK and checked by depth
+   (``_reacquire_carried``); a carried point found by depth alone at its gripper-moved pixel moves to
+   where the rigid pose finds it;
 7. the last-valid rule of the converter (:func:`~lerobot_egoavflow.flow3d.hold_last_valid`): an unseen
    point keeps its last observed position in the marker frame, with indicator 0.
 
@@ -40,6 +46,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from lerobot_egoavflow.flow3d import DEFAULT_DEPTH_WINDOW, hold_last_valid, robust_depth_at
 from lerobot_egoavflow.geometry.camera import PinholeCamera
@@ -83,6 +90,14 @@ class LiveFlowConfig:
         0.1  # correlation bonus of the gripper's motion for a point near the closed gripper
     )
     carried_min_motion_m: float = 0.02  # gripper motion at a point that shows whether the point moved with it
+    # An image-checked point whose window centre reads nothing or the background behind it (a thin part, a
+    # silhouette) is measured on the window's nearest surface, which needs this share of the window.
+    nearest_surface: bool = True
+    nearest_min_fraction: float = 0.12
+    # A lost carried point is also looked for where the object's rigid pose, fitted to its seen points and
+    # their layout at the start, puts it (where the fit's RMS residual is at most ``max_rigid_rms_m``).
+    rigid_reacquire: bool = True
+    max_rigid_rms_m: float = 0.01
 
 
 def warp_to_view(
@@ -155,6 +170,7 @@ class LiveFlow:
         self.camera = camera
         self.config = config or LiveFlowConfig()
         self.points = np.asarray(points_marker_n3, dtype=np.float64).copy()
+        self._shape = self.points.copy()  # the points' layout when tracking starts (a rigid object's)
         n = len(self.points)
         self.seen = np.zeros(n, dtype=bool)  # observed in the last tick
         self.tracked = np.zeros(n, dtype=bool)  # ... by LK (else found at its predicted pixel)
@@ -248,6 +264,8 @@ class LiveFlow:
         found = np.full((n, 2), np.nan)
         chosen = np.zeros(n, dtype=np.int64)
         tracked = np.zeros(n, dtype=bool)
+        matched = np.zeros(n, dtype=bool)  # found at a predicted pixel whose image matches its template
+        unchecked = np.zeros(n, dtype=bool)  # ... found there by depth alone (no image, or carried)
         rejects = np.zeros(n, dtype=np.int64)
         warped_of: dict[int, np.ndarray] = {}  # each template warped into the live view, by id
         in_view_any = np.zeros(n, dtype=bool)
@@ -302,7 +320,7 @@ class LiveFlow:
                     continue
                 in_view_any[i] = True
                 if self.template_gray[i] is None or self.carried[i]:
-                    found[i], chosen[i] = guess[i], h
+                    found[i], chosen[i], unchecked[i] = guess[i], h, True
                     break
                 if not cfg.depth_fallback:
                     break
@@ -319,7 +337,7 @@ class LiveFlow:
                     )[0]
                     score = max(score, warped_score)
                 if score >= cfg.min_ncc and score > best[i]:
-                    best[i], found[i], chosen[i] = score, guess[i], h
+                    best[i], found[i], chosen[i], matched[i] = score, guess[i], h, True
                 elif score < cfg.min_ncc:
                     rejects[i] |= LOW_NCC
         candidate = np.all(np.isfinite(found), axis=1)
@@ -354,11 +372,30 @@ class LiveFlow:
         lost_by[~candidate & ~in_view_any] = LOST_BY.index("out_of_view")
         with np.errstate(invalid="ignore"):
             lost_by[candidate & (np.abs(z - z_pred) <= jump) & ~seen] = LOST_BY.index("edge")
+        # An image-checked point whose reading is missing or behind its prediction (the background beside
+        # a silhouette or a thin part) is seen where the window's nearest surface is at its predicted depth.
+        retry = (
+            candidate
+            & ~seen
+            & (tracked | matched)
+            & cfg.nearest_surface
+            & self.camera.in_image(found, cfg.margin_px)
+        )
+        with np.errstate(invalid="ignore"):
+            retry &= ~(z <= z_pred + jump)
+        if retry.any():
+            z_near = self._nearest_surface(depth, found[retry])
+            with np.errstate(invalid="ignore"):
+                ok = np.abs(z_near - z_pred[retry]) <= cfg.same_surface_m
+            idx = np.flatnonzero(retry)[ok]
+            z[idx], seen[idx] = z_near[ok], True
         lost_by[seen] = LOST_BY.index("seen")
         p_cam = self.camera.unproject(np.where(seen[:, None], found, 0.0), np.where(seen, z, 0.0))
         observed = transform_points(T_marker_cam, p_cam)
         if T_delta is not None:
-            self._reacquire_carried(gray, depth, T_marker_cam, hypotheses[GRIPPER], seen, observed, found, z)
+            self._reacquire_carried(
+                gray, depth, T_marker_cam, hypotheses[GRIPPER], seen, unchecked, observed, found, z
+            )
             lost_by[seen] = LOST_BY.index("seen")
             chosen[seen & self.carried] = GRIPPER
         self.points = hold_last_valid(
@@ -406,6 +443,7 @@ class LiveFlow:
         T_marker_cam: np.ndarray,
         carried_n3: np.ndarray,
         seen: np.ndarray,
+        unchecked: np.ndarray,
         observed: np.ndarray,
         found: np.ndarray,
         z: np.ndarray,
@@ -413,44 +451,79 @@ class LiveFlow:
         """Look again for the carried points not seen, where the carried object's own motion takes them.
 
         The gripper's motion (``carried_n3``, each point moved with it) misses how the object slips and
-        turns in the grasp; the carried points seen this tick measure it: the median of their observed
-        minus gripper-moved positions. A lost carried point is looked for at its gripper-moved position
-        shifted by that, refined by LK from its template (at most ``max_correction_px``), and is seen
-        where the depth there is its predicted depth within ``same_surface_m``. The shift also moves the
-        estimate of a carried point still not seen. Updates ``seen``, ``observed``, ``found``, ``z`` and
-        ``carried_n3`` in place.
+        turns in the grasp; the carried points LK tracked this tick measure it: the object's rigid pose
+        fitted to them and to the points' layout when tracking started (at least three, with an RMS
+        residual of at most ``max_rigid_rms_m``), else the median of their observed minus gripper-moved
+        positions (a shift). A lost carried point is looked for where the rigid pose puts it, then at its
+        gripper-moved position shifted, refined by LK from its template (at most ``max_correction_px``),
+        and is seen where the depth there (the window's nearest surface where the centre reads nothing or
+        the background) is its predicted depth within ``same_surface_m``. A carried point that was only
+        found at its gripper-moved pixel by depth (``unchecked``) moves to where the rigid pose finds it.
+        The shift also moves the estimate of a carried point still not seen. Updates ``seen``,
+        ``observed``, ``found``, ``z`` and ``carried_n3`` in place.
         """
         cfg = self.config
-        ref = seen & self.carried
-        lost = np.flatnonzero(~seen & self.carried)
+        ref = seen & self.carried & ~unchecked
+        lost = np.flatnonzero(self.carried & (~seen | unchecked))
         if not ref.any() or len(lost) == 0:
             return
+        unseen = ~seen[lost]
         shift = np.median(observed[ref] - carried_n3[ref], axis=0)
-        carried_n3[lost] += shift
-        guess, z_pred = self.camera.project(
-            transform_points(invert_transform(T_marker_cam), carried_n3[lost])
-        )
-        uv = guess.copy()
-        for k, i in enumerate(lost):
-            if self.template_gray[i] is None or not np.all(np.isfinite(guess[k])):
+        carried_n3[lost[unseen]] += shift
+        candidates = [(carried_n3[lost], unseen)]
+        if cfg.rigid_reacquire and ref.sum() >= 3:
+            a, b = observed[ref], self._shape[ref]
+            R, _ = Rotation.align_vectors(a - a.mean(0), b - b.mean(0))
+            rigid = R.apply(self._shape - b.mean(0)) + a.mean(0)
+            if np.sqrt(np.mean(np.sum((rigid[ref] - a) ** 2, axis=1))) <= cfg.max_rigid_rms_m:
+                candidates.insert(0, (rigid[lost], np.ones(len(lost), dtype=bool)))
+        T_cam_marker = invert_transform(T_marker_cam)
+        resolved = np.zeros(len(lost), dtype=bool)
+        for prediction, eligible in candidates:
+            pending = eligible & ~resolved
+            if not pending.any():
                 continue
-            uv_k, ok = track_points(
-                self.template_gray[i], self.template_uv[i : i + 1], gray, guess[k : k + 1], cfg.lk
-            )
-            if ok[0] and np.linalg.norm(uv_k[0] - guess[k]) <= cfg.max_correction_px:
-                uv[k] = uv_k[0]
-        inside = self.camera.in_image(uv, cfg.margin_px) & (z_pred > 0)
-        z_new = np.full(len(lost), np.nan)
-        if inside.any():
-            z_new[inside] = robust_depth_at(depth[None], uv[inside][None], window=cfg.depth_window)[0]
-        with np.errstate(invalid="ignore"):
-            ok = inside & (np.abs(z_new - z_pred) <= cfg.same_surface_m)
-        if not ok.any():
-            return
-        idx = lost[ok]
-        p_cam = self.camera.unproject(uv[ok], z_new[ok])
-        observed[idx] = transform_points(T_marker_cam, p_cam)
-        seen[idx], found[idx], z[idx] = True, uv[ok], z_new[ok]
+            todo = lost[pending]
+            guess, z_pred = self.camera.project(transform_points(T_cam_marker, prediction[pending]))
+            uv = guess.copy()
+            for k, i in enumerate(todo):
+                if self.template_gray[i] is None or not np.all(np.isfinite(guess[k])):
+                    continue
+                uv_k, ok = track_points(
+                    self.template_gray[i], self.template_uv[i : i + 1], gray, guess[k : k + 1], cfg.lk
+                )
+                if ok[0] and np.linalg.norm(uv_k[0] - guess[k]) <= cfg.max_correction_px:
+                    uv[k] = uv_k[0]
+            inside = self.camera.in_image(uv, cfg.margin_px) & (z_pred > 0)
+            z_new = np.full(len(todo), np.nan)
+            if inside.any():
+                z_new[inside] = robust_depth_at(depth[None], uv[inside][None], window=cfg.depth_window)[0]
+            with np.errstate(invalid="ignore"):
+                far = inside & ~(np.abs(z_new - z_pred) <= cfg.same_surface_m) & ~(z_new < z_pred)
+            if cfg.nearest_surface and far.any():  # nothing or the background at the centre
+                z_new[far] = self._nearest_surface(depth, uv[far])
+            with np.errstate(invalid="ignore"):
+                ok = inside & (np.abs(z_new - z_pred) <= cfg.same_surface_m)
+            if not ok.any():
+                continue
+            idx = todo[ok]
+            p_cam = self.camera.unproject(uv[ok], z_new[ok])
+            observed[idx] = transform_points(T_marker_cam, p_cam)
+            seen[idx], found[idx], z[idx] = True, uv[ok], z_new[ok]
+            carried_n3[idx] = prediction[pending][ok]
+            resolved[np.flatnonzero(pending)[ok]] = True
+
+    def _nearest_surface(self, depth: np.ndarray, uv_k2: np.ndarray) -> np.ndarray:
+        """The depth ``(K,)`` of the nearest surface in each pixel's robust-depth window (NaN without
+        ``nearest_min_fraction`` of the window on it)."""
+        cfg = self.config
+        return robust_depth_at(
+            depth[None],
+            uv_k2[None],
+            window=cfg.depth_window,
+            min_valid_fraction=cfg.nearest_min_fraction,
+            surface="nearest",
+        )[0]
 
     def _support_motion(
         self, gray: np.ndarray, depth: np.ndarray, T_marker_cam: np.ndarray, T_delta: np.ndarray | None
