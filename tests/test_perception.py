@@ -338,22 +338,26 @@ def test_arm_mask_matches_the_rendered_arms_and_keeps_them_out_of_the_scene_mesh
 
 
 def test_a_lost_carried_point_is_found_again_where_the_objects_rigid_pose_puts_it():
-    """Four points on a textured plane carried by the closed gripper (3 cm per tick), the plane turning
-    4 degrees a tick in the grasp: the fourth point, hidden for a tick, is found again on the next where
-    the rigid pose fitted to the other three puts it, within 2 mm. Without that rule it is found at its
-    gripper-moved pixel by depth alone (the plane is there too), more than 5 mm from where it is."""
+    """Four points near the corners of a textured square (0.6 m, before a wall at 0.9 m) carried by the
+    closed gripper (3 cm per tick), the square turning 4 degrees a tick in the grasp: the fourth point,
+    hidden for a tick, is found again on the next where the rigid pose fitted to the other three puts it,
+    within 2 mm. Without that rule, where the gripper's motion and the other points' shift take it, it
+    is more than 5 mm off."""
     tex = cv2.resize(_texture(480, 640), (CAMERA.width, CAMERA.height))
-    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    depth = np.full((CAMERA.height, CAMERA.width), 0.9, dtype=np.float32)
+    depth[92:149, 132:189] = 0.6  # the square, 57 px wide
     cam = np.eye(4)
     centre = np.array([160.0, 120.0])
     uv0 = centre + np.array([[-25.0, -25.0], [25.0, -25.0], [-25.0, 25.0], [25.0, 25.0]])
 
-    def moved(k: int) -> tuple[np.ndarray, np.ndarray]:
-        """The image and the points' pixels after ``k`` ticks."""
+    def moved(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The image, the depth and the points' pixels after ``k`` ticks."""
         M = cv2.getRotationMatrix2D((float(centre[0]), float(centre[1])), 4.0 * k, 1.0)
         M[0, 2] += CAMERA.fx * 0.03 * k / 0.6
-        image = cv2.warpAffine(tex, M, tex.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-        return image, uv0 @ M[:, :2].T + M[:, 2]
+        size = tex.shape[::-1]
+        image = cv2.warpAffine(tex, M, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        moved_depth = cv2.warpAffine(depth, M, size, flags=cv2.INTER_NEAREST, borderValue=0.9)
+        return image, moved_depth, uv0 @ M[:, :2].T + M[:, 2]
 
     def gripper(k: int) -> np.ndarray:
         T = np.eye(4)
@@ -365,17 +369,16 @@ def test_a_lost_carried_point_is_found_again_where_the_objects_rigid_pose_puts_i
         flow.step(tex, depth, cam, gripper(0))  # the gripper closes ...
         flow.step(tex, depth, cam, gripper(0))  # ... and its neighbours are carried
         assert flow.carried.all()
-        image, uv = moved(1)
-        out = flow.step(image, depth, cam, gripper(1))
+        image, d, uv = moved(1)
+        out = flow.step(image, d, cam, gripper(1))
         assert out[:, 3].all()
-        image, uv = moved(2)
-        hidden = depth.copy()
+        image, d, uv = moved(2)
         u, v = np.rint(uv[3]).astype(int)
-        hidden[v - 12 : v + 13, u - 12 : u + 13] = 0.45  # a nearer surface over the fourth point
-        out = flow.step(image, hidden, cam, gripper(2))
+        d[v - 12 : v + 13, u - 12 : u + 13] = 0.45  # a nearer surface over the fourth point
+        out = flow.step(image, d, cam, gripper(2))
         assert out[:, 3].tolist() == [1.0, 1.0, 1.0, 0.0]
-        image, uv = moved(3)
-        out = flow.step(image, depth, cam, gripper(3))
+        image, d, uv = moved(3)
+        out = flow.step(image, d, cam, gripper(3))
         assert out[:, 3].all()
         np.testing.assert_allclose(out[:3, :3], CAMERA.unproject(uv[:3], np.full(3, 0.6)), atol=2e-3)
         error = np.linalg.norm(out[3, :3] - CAMERA.unproject(uv[3], 0.6))

@@ -25,11 +25,10 @@ Every tick, for each query point:
    silhouette) is measured on the window's nearest surface instead, and seen where that surface is at
    its predicted depth within ``same_surface_m`` (``nearest_surface``);
 6. a carried point not seen is looked for again where the object's own motion takes it: the rigid pose
-   of the object fitted to the carried points LK tracked this tick and to the points' layout when
-   tracking started (``rigid_reacquire``), else the gripper's motion shifted by how those points moved
-   against it (the object slipping and turning in the grasp), refined by LK and checked by depth
-   (``_reacquire_carried``); a carried point found by depth alone at its gripper-moved pixel moves to
-   where the rigid pose finds it;
+   of the object fitted to the carried points seen this tick and to the points' layout when tracking
+   started (``rigid_reacquire``), then the gripper's motion shifted by how those points moved against
+   it (the object slipping and turning in the grasp), refined by LK and checked by depth
+   (``_reacquire_carried``);
 7. the last-valid rule of the converter (:func:`~lerobot_egoavflow.flow3d.hold_last_valid`): an unseen
    point keeps its last observed position in the marker frame, with indicator 0.
 
@@ -265,7 +264,6 @@ class LiveFlow:
         chosen = np.zeros(n, dtype=np.int64)
         tracked = np.zeros(n, dtype=bool)
         matched = np.zeros(n, dtype=bool)  # found at a predicted pixel whose image matches its template
-        unchecked = np.zeros(n, dtype=bool)  # ... found there by depth alone (no image, or carried)
         rejects = np.zeros(n, dtype=np.int64)
         warped_of: dict[int, np.ndarray] = {}  # each template warped into the live view, by id
         in_view_any = np.zeros(n, dtype=bool)
@@ -320,7 +318,7 @@ class LiveFlow:
                     continue
                 in_view_any[i] = True
                 if self.template_gray[i] is None or self.carried[i]:
-                    found[i], chosen[i], unchecked[i] = guess[i], h, True
+                    found[i], chosen[i] = guess[i], h
                     break
                 if not cfg.depth_fallback:
                     break
@@ -393,9 +391,7 @@ class LiveFlow:
         p_cam = self.camera.unproject(np.where(seen[:, None], found, 0.0), np.where(seen, z, 0.0))
         observed = transform_points(T_marker_cam, p_cam)
         if T_delta is not None:
-            self._reacquire_carried(
-                gray, depth, T_marker_cam, hypotheses[GRIPPER], seen, unchecked, observed, found, z
-            )
+            self._reacquire_carried(gray, depth, T_marker_cam, hypotheses[GRIPPER], seen, observed, found, z)
             lost_by[seen] = LOST_BY.index("seen")
             chosen[seen & self.carried] = GRIPPER
         self.points = hold_last_valid(
@@ -443,7 +439,6 @@ class LiveFlow:
         T_marker_cam: np.ndarray,
         carried_n3: np.ndarray,
         seen: np.ndarray,
-        unchecked: np.ndarray,
         observed: np.ndarray,
         found: np.ndarray,
         z: np.ndarray,
@@ -451,38 +446,36 @@ class LiveFlow:
         """Look again for the carried points not seen, where the carried object's own motion takes them.
 
         The gripper's motion (``carried_n3``, each point moved with it) misses how the object slips and
-        turns in the grasp; the carried points LK tracked this tick measure it: the object's rigid pose
-        fitted to them and to the points' layout when tracking started (at least three, with an RMS
-        residual of at most ``max_rigid_rms_m``), else the median of their observed minus gripper-moved
-        positions (a shift). A lost carried point is looked for where the rigid pose puts it, then at its
-        gripper-moved position shifted, refined by LK from its template (at most ``max_correction_px``),
-        and is seen where the depth there (the window's nearest surface where the centre reads nothing or
-        the background) is its predicted depth within ``same_surface_m``. A carried point that was only
-        found at its gripper-moved pixel by depth (``unchecked``) moves to where the rigid pose finds it.
-        The shift also moves the estimate of a carried point still not seen. Updates ``seen``,
+        turns in the grasp; the carried points seen this tick measure it: the object's rigid pose fitted
+        to them and to the points' layout when tracking started (at least three, with an RMS residual of
+        at most ``max_rigid_rms_m``), and the median of their observed minus gripper-moved positions (a
+        shift). A lost carried point is looked for where the rigid pose puts it, then at its gripper-moved
+        position shifted, each refined by LK from its template (at most ``max_correction_px``), and is
+        seen where the depth there (the window's nearest surface where the centre reads nothing or the
+        background) is its predicted depth within ``same_surface_m``. The shift also moves the estimate
+        of a carried point still not seen. Updates ``seen``,
         ``observed``, ``found``, ``z`` and ``carried_n3`` in place.
         """
         cfg = self.config
-        ref = seen & self.carried & ~unchecked
-        lost = np.flatnonzero(self.carried & (~seen | unchecked))
+        ref = seen & self.carried
+        lost = np.flatnonzero(~seen & self.carried)
         if not ref.any() or len(lost) == 0:
             return
-        unseen = ~seen[lost]
         shift = np.median(observed[ref] - carried_n3[ref], axis=0)
-        carried_n3[lost[unseen]] += shift
-        candidates = [(carried_n3[lost], unseen)]
+        carried_n3[lost] += shift
+        candidates = [carried_n3[lost]]
         if cfg.rigid_reacquire and ref.sum() >= 3:
             a, b = observed[ref], self._shape[ref]
             R, _ = Rotation.align_vectors(a - a.mean(0), b - b.mean(0))
             rigid = R.apply(self._shape - b.mean(0)) + a.mean(0)
             if np.sqrt(np.mean(np.sum((rigid[ref] - a) ** 2, axis=1))) <= cfg.max_rigid_rms_m:
-                candidates.insert(0, (rigid[lost], np.ones(len(lost), dtype=bool)))
+                candidates.insert(0, rigid[lost])
         T_cam_marker = invert_transform(T_marker_cam)
         resolved = np.zeros(len(lost), dtype=bool)
-        for prediction, eligible in candidates:
-            pending = eligible & ~resolved
+        for prediction in candidates:
+            pending = ~resolved
             if not pending.any():
-                continue
+                break
             todo = lost[pending]
             guess, z_pred = self.camera.project(transform_points(T_cam_marker, prediction[pending]))
             uv = guess.copy()
