@@ -187,8 +187,8 @@ def _live_flow_against_truth(seeds: tuple[int, ...] = HELD_OUT_SEEDS, steps: int
 @pytest.mark.slow
 def test_live_flow_meets_the_error_target_against_the_simulation_truth():
     """Issue 20's accuracy target on seeds the tracker was not tuned on: median error under 1 cm while
-    both see a point (measured 4.9 mm), and indicators agreeing on at least 85 % of the point-steps
-    (measured 90.6 %, no hidden point reported seen; the 95 % target is the strict xfail below)."""
+    both see a point (measured 5.3 mm), and indicators agreeing on at least 85 % of the point-steps
+    (measured 94.7 %, no hidden point reported seen; the 95 % target is the strict xfail below)."""
     median, agreement = _live_flow_against_truth()
     print(f"live flow: median {median * 1000:.1f} mm, agreement {agreement:.1%}")
     assert median < 0.01
@@ -196,7 +196,7 @@ def test_live_flow_meets_the_error_target_against_the_simulation_truth():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 20's 95 % indicator agreement is not met yet (90.6 % held out)")
+@pytest.mark.xfail(strict=True, reason="issue 20's 95 % indicator agreement is not met yet (94.7 % held out)")
 def test_live_flow_meets_the_agreement_target_against_the_simulation_truth():
     """Strict: once the tracker's indicators agree on 95 % of the point-steps, this test fails until the
     mark is removed."""
