@@ -14,8 +14,9 @@ estimated against the true motion (mm), and every miss.
 Settings are chosen on seeds 1000-1004 and 1008-1015; tests/test_perception.py holds out 1005-1007.
 
 Run: ``python benchmarks/diag_live_flow.py --task spray --seeds 1000 1001 --steps 40``; with
-``--baseline nearest_surface=False rigid_reacquire=False`` the same seeds also run without those rules
-first, and the last line is ``LiveFlow.step``'s time against theirs in the same run.
+``--baseline rigid_reacquire=False`` the same seeds also run without that rule first (any
+``LiveFlowConfig`` overrides), and the last line is ``LiveFlow.step``'s time against theirs in the
+same run.
 """
 
 from __future__ import annotations

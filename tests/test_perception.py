@@ -79,8 +79,9 @@ def test_depth_consistency_marks_a_nearer_surface_occluded():
 def test_a_point_at_a_silhouette_is_measured_on_the_nearest_surface_of_its_depth_window():
     """The plane behind the second point drops away from its pixel's column on (a silhouette: its
     window's centre reads the background 30 cm behind it): the point is still seen, at its own depth,
-    read on the two columns of its surface in the window; without the nearest-surface rule it is lost,
-    and a nearer surface beside the background (another body) does not make it seen."""
+    read on the two columns of its surface in the window, with the nearest-surface rule; without it (the
+    default) it is lost, and a nearer surface beside the background (another body) does not make it
+    seen."""
     rgb = np.repeat(_texture()[..., None], 3, axis=-1)
     depth = np.full((CAMERA.height, CAMERA.width), 0.6)
     T_marker_cam = np.eye(4)
@@ -89,12 +90,13 @@ def test_a_point_at_a_silhouette_is_measured_on_the_nearest_surface_of_its_depth
     silhouette[:, 220:] = 0.9
     beside = silhouette.copy()
     beside[:, 200:220] = 0.45
-    for config, want in ((LiveFlowConfig(), 1.0), (LiveFlowConfig(nearest_surface=False), 0.0)):
+    for config, want in ((LiveFlowConfig(nearest_surface=True), 1.0), (LiveFlowConfig(), 0.0)):
         flow = LiveFlow.from_pixels(CAMERA, uv, rgb, depth, T_marker_cam, config)
         out = flow.step(rgb, silhouette, T_marker_cam)
         assert out[:, 3].tolist() == [1.0, want]
         np.testing.assert_allclose(out[1, :3], CAMERA.unproject(uv[1], 0.6), atol=1e-6)
-    out = LiveFlow.from_pixels(CAMERA, uv, rgb, depth, T_marker_cam).step(rgb, beside, T_marker_cam)
+    flow = LiveFlow.from_pixels(CAMERA, uv, rgb, depth, T_marker_cam, LiveFlowConfig(nearest_surface=True))
+    out = flow.step(rgb, beside, T_marker_cam)
     assert out[:, 3].tolist() == [1.0, 0.0]
 
 
@@ -187,8 +189,8 @@ def _live_flow_against_truth(seeds: tuple[int, ...] = HELD_OUT_SEEDS, steps: int
 @pytest.mark.slow
 def test_live_flow_meets_the_error_target_against_the_simulation_truth():
     """Issue 20's accuracy target on seeds the tracker was not tuned on: median error under 1 cm while
-    both see a point (measured 5.3 mm), and indicators agreeing on at least 85 % of the point-steps
-    (measured 94.7 %, no hidden point reported seen; the 95 % target is the strict xfail below)."""
+    both see a point (measured 4.9 mm), and indicators agreeing on at least 85 % of the point-steps
+    (measured 94.3 %, no hidden point reported seen; the 95 % target is the strict xfail below)."""
     median, agreement = _live_flow_against_truth()
     print(f"live flow: median {median * 1000:.1f} mm, agreement {agreement:.1%}")
     assert median < 0.01
@@ -196,7 +198,7 @@ def test_live_flow_meets_the_error_target_against_the_simulation_truth():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 20's 95 % indicator agreement is not met yet (94.7 % held out)")
+@pytest.mark.xfail(strict=True, reason="issue 20's 95 % indicator agreement is not met yet (94.3 % held out)")
 def test_live_flow_meets_the_agreement_target_against_the_simulation_truth():
     """Strict: once the tracker's indicators agree on 95 % of the point-steps, this test fails until the
     mark is removed."""
@@ -342,7 +344,7 @@ def test_a_lost_carried_point_is_found_again_where_the_objects_rigid_pose_puts_i
     closed gripper (3 cm per tick), the square turning 4 degrees a tick in the grasp: the fourth point,
     hidden for a tick, is found again on the next where the rigid pose fitted to the other three puts it,
     within 2 mm. Without that rule, where the gripper's motion and the other points' shift take it, it
-    is more than 5 mm off."""
+    is not found within 5 mm."""
     tex = cv2.resize(_texture(480, 640), (CAMERA.width, CAMERA.height))
     depth = np.full((CAMERA.height, CAMERA.width), 0.9, dtype=np.float32)
     depth[92:149, 132:189] = 0.6  # the square, 57 px wide
@@ -379,7 +381,10 @@ def test_a_lost_carried_point_is_found_again_where_the_objects_rigid_pose_puts_i
         assert out[:, 3].tolist() == [1.0, 1.0, 1.0, 0.0]
         image, d, uv = moved(3)
         out = flow.step(image, d, cam, gripper(3))
-        assert out[:, 3].all()
+        assert out[:3, 3].all()
         np.testing.assert_allclose(out[:3, :3], CAMERA.unproject(uv[:3], np.full(3, 0.6)), atol=2e-3)
         error = np.linalg.norm(out[3, :3] - CAMERA.unproject(uv[3], 0.6))
-        assert error < 2e-3 if rigid else error > 5e-3
+        if rigid:
+            assert out[3, 3] == 1.0 and error < 2e-3
+        else:  # lost, or found where it is not
+            assert out[3, 3] == 0.0 or error > 5e-3

@@ -90,8 +90,10 @@ class LiveFlowConfig:
     )
     carried_min_motion_m: float = 0.02  # gripper motion at a point that shows whether the point moved with it
     # An image-checked point whose window centre reads nothing or the background behind it (a thin part, a
-    # silhouette) is measured on the window's nearest surface, which needs this share of the window.
-    nearest_surface: bool = True
+    # silhouette) is measured on the window's nearest surface, which needs this share of the window. Off by
+    # default: on the rig's 160 x 120 frames a window's nearest surface is often another part of the object
+    # (a pixel there is 8 mm at 0.6 m), and the points it keeps seen doubled the median error there.
+    nearest_surface: bool = False
     nearest_min_fraction: float = 0.12
     # A lost carried point is also looked for where the object's rigid pose, fitted to its seen points and
     # their layout at the start, puts it (where the fit's RMS residual is at most ``max_rigid_rms_m``).
