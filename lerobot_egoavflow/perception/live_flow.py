@@ -22,8 +22,9 @@ Every tick, for each query point:
    both the point is not seen (``same_surface_m`` both ways for a point found at its prediction alone
    or carried). A point whose image matched its template (LK's checks, or the correlation at its
    predicted pixel) but whose window centre reads nothing or the background behind it (a thin part, a
-   silhouette) is measured on the window's nearest surface instead, and seen where that surface is at
-   its predicted depth within ``same_surface_m`` (``nearest_surface``);
+   silhouette) can be measured on the window's nearest surface instead, and seen where that surface is
+   at its predicted depth within ``same_surface_m`` (``nearest_surface``, off by default: at a low
+   resolution that surface is often another part of the object);
 6. a carried point not seen is looked for again where the object's own motion takes it: the rigid pose
    of the object fitted to the carried points seen this tick and to the points' layout when tracking
    started (``rigid_reacquire``), then the gripper's motion shifted by how those points moved against
