@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from lerobot_egoavflow.geometry.camera import D435_COLOR
 from lerobot_egoavflow.geometry.se3 import transform_points
-from lerobot_egoavflow.perception.live_flow import MOTIONS, LiveFlow
+from lerobot_egoavflow.perception.live_flow import MOTIONS, LiveFlow, LiveFlowConfig
 from lerobot_egoavflow.perception.query_points import (
     QueryPointError,
     load_query_pixels,
@@ -74,6 +74,30 @@ def test_depth_consistency_marks_a_nearer_surface_occluded():
     out = flow.step(rgb, bump, T_marker_cam)
     assert out[:, 3].tolist() == [1.0, 1.0]
     assert out[1, 2] == pytest.approx(0.57, abs=1e-6)
+
+
+def test_a_point_at_a_silhouette_is_measured_on_the_nearest_surface_of_its_depth_window():
+    """The plane behind the second point drops away from its pixel's column on (a silhouette: its
+    window's centre reads the background 30 cm behind it): the point is still seen, at its own depth,
+    read on the two columns of its surface in the window, with the nearest-surface rule; without it (the
+    default) it is lost, and a nearer surface beside the background (another body) does not make it
+    seen."""
+    rgb = np.repeat(_texture()[..., None], 3, axis=-1)
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    T_marker_cam = np.eye(4)
+    uv = np.array([[100.0, 80.0], [220.0, 160.0]])
+    silhouette = depth.copy()
+    silhouette[:, 220:] = 0.9
+    beside = silhouette.copy()
+    beside[:, 200:220] = 0.45
+    for config, want in ((LiveFlowConfig(nearest_surface=True), 1.0), (LiveFlowConfig(), 0.0)):
+        flow = LiveFlow.from_pixels(CAMERA, uv, rgb, depth, T_marker_cam, config)
+        out = flow.step(rgb, silhouette, T_marker_cam)
+        assert out[:, 3].tolist() == [1.0, want]
+        np.testing.assert_allclose(out[1, :3], CAMERA.unproject(uv[1], 0.6), atol=1e-6)
+    flow = LiveFlow.from_pixels(CAMERA, uv, rgb, depth, T_marker_cam, LiveFlowConfig(nearest_surface=True))
+    out = flow.step(rgb, beside, T_marker_cam)
+    assert out[:, 3].tolist() == [1.0, 0.0]
 
 
 def test_live_flow_follows_a_known_camera_motion():
@@ -166,7 +190,7 @@ def _live_flow_against_truth(seeds: tuple[int, ...] = HELD_OUT_SEEDS, steps: int
 def test_live_flow_meets_the_error_target_against_the_simulation_truth():
     """Issue 20's accuracy target on seeds the tracker was not tuned on: median error under 1 cm while
     both see a point (measured 4.9 mm), and indicators agreeing on at least 85 % of the point-steps
-    (measured 90.6 %, no hidden point reported seen; the 95 % target is the strict xfail below)."""
+    (measured 94.3 %, no hidden point reported seen; the 95 % target is the strict xfail below)."""
     median, agreement = _live_flow_against_truth()
     print(f"live flow: median {median * 1000:.1f} mm, agreement {agreement:.1%}")
     assert median < 0.01
@@ -174,7 +198,7 @@ def test_live_flow_meets_the_error_target_against_the_simulation_truth():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 20's 95 % indicator agreement is not met yet (90.6 % held out)")
+@pytest.mark.xfail(strict=True, reason="issue 20's 95 % indicator agreement is not met yet (94.3 % held out)")
 def test_live_flow_meets_the_agreement_target_against_the_simulation_truth():
     """Strict: once the tracker's indicators agree on 95 % of the point-steps, this test fails until the
     mark is removed."""
@@ -313,3 +337,54 @@ def test_arm_mask_matches_the_rendered_arms_and_keeps_them_out_of_the_scene_mesh
 
     assert on_arms(unmasked.mesh()) > 0.01
     assert on_arms(masked.mesh()) < 0.2 * on_arms(unmasked.mesh())
+
+
+def test_a_lost_carried_point_is_found_again_where_the_objects_rigid_pose_puts_it():
+    """Four points near the corners of a textured square (0.6 m, before a wall at 0.9 m) carried by the
+    closed gripper (3 cm per tick), the square turning 4 degrees a tick in the grasp: the fourth point,
+    hidden for a tick, is found again on the next where the rigid pose fitted to the other three puts it,
+    within 2 mm. Without that rule, where the gripper's motion and the other points' shift take it, it
+    is not found within 5 mm."""
+    tex = cv2.resize(_texture(480, 640), (CAMERA.width, CAMERA.height))
+    depth = np.full((CAMERA.height, CAMERA.width), 0.9, dtype=np.float32)
+    depth[92:149, 132:189] = 0.6  # the square, 57 px wide
+    cam = np.eye(4)
+    centre = np.array([160.0, 120.0])
+    uv0 = centre + np.array([[-25.0, -25.0], [25.0, -25.0], [-25.0, 25.0], [25.0, 25.0]])
+
+    def moved(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The image, the depth and the points' pixels after ``k`` ticks."""
+        M = cv2.getRotationMatrix2D((float(centre[0]), float(centre[1])), 4.0 * k, 1.0)
+        M[0, 2] += CAMERA.fx * 0.03 * k / 0.6
+        size = tex.shape[::-1]
+        image = cv2.warpAffine(tex, M, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        moved_depth = cv2.warpAffine(depth, M, size, flags=cv2.INTER_NEAREST, borderValue=0.9)
+        return image, moved_depth, uv0 @ M[:, :2].T + M[:, 2]
+
+    def gripper(k: int) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = CAMERA.unproject(centre, 0.6) + np.array([0.03 * k, 0.03, 0.0])
+        return T
+
+    for config, rigid in ((LiveFlowConfig(), True), (LiveFlowConfig(rigid_reacquire=False), False)):
+        flow = LiveFlow.from_pixels(CAMERA, uv0, tex, depth, cam, config)
+        flow.step(tex, depth, cam, gripper(0))  # the gripper closes ...
+        flow.step(tex, depth, cam, gripper(0))  # ... and its neighbours are carried
+        assert flow.carried.all()
+        image, d, uv = moved(1)
+        out = flow.step(image, d, cam, gripper(1))
+        assert out[:, 3].all()
+        image, d, uv = moved(2)
+        u, v = np.rint(uv[3]).astype(int)
+        d[v - 12 : v + 13, u - 12 : u + 13] = 0.45  # a nearer surface over the fourth point
+        out = flow.step(image, d, cam, gripper(2))
+        assert out[:, 3].tolist() == [1.0, 1.0, 1.0, 0.0]
+        image, d, uv = moved(3)
+        out = flow.step(image, d, cam, gripper(3))
+        assert out[:3, 3].all()
+        np.testing.assert_allclose(out[:3, :3], CAMERA.unproject(uv[:3], np.full(3, 0.6)), atol=2e-3)
+        error = np.linalg.norm(out[3, :3] - CAMERA.unproject(uv[3], 0.6))
+        if rigid:
+            assert out[3, 3] == 1.0 and error < 2e-3
+        else:  # lost, or found where it is not
+            assert out[3, 3] == 0.0 or error > 5e-3
