@@ -23,6 +23,17 @@ from policy_dataset import make_policy_dataset, tiny_train_args
 
 BIN = Path(sys.executable).parent
 STEPS = 8
+# lerobot-train as two gloo processes (accelerate's torchrun launcher; see the module docstring)
+LAUNCH_TWO = [
+    str(BIN / "accelerate"),
+    "launch",
+    "--multi_gpu",
+    "--num_processes=2",
+    "--num_machines=1",
+    "--mixed_precision=no",
+    "--dynamo_backend=no",
+    str(BIN / "lerobot-train"),
+]
 
 pytestmark = pytest.mark.slow
 
@@ -60,20 +71,7 @@ def test_two_processes_follow_one_process_at_twice_the_batch_and_resume_in_one(t
     root = tmp_path / "dataset"
     make_policy_dataset(root, n_episodes=2, n_frames=30)
     two = tmp_path / "two"
-    log_two = _run(
-        [
-            str(BIN / "accelerate"),
-            "launch",
-            "--multi_gpu",
-            "--num_processes=2",
-            "--num_machines=1",
-            "--mixed_precision=no",
-            "--dynamo_backend=no",
-            str(BIN / "lerobot-train"),
-            *_train_args(root, two, batch_size=4),
-        ],
-        tmp_path,
-    )
+    log_two = _run([*LAUNCH_TWO, *_train_args(root, two, batch_size=4)], tmp_path)
     assert "Effective batch size: 4 x 2 = 8" in log_two
     log_one = _run([str(BIN / "lerobot-train"), *_train_args(root, tmp_path / "one", batch_size=8)], tmp_path)
     assert "Effective batch size: 8 x 1 = 8" in log_one
@@ -115,22 +113,12 @@ def test_the_compiled_loss_under_ddp_follows_the_eager_ddp_curve(tmp_path):
     run's at every step (the same samples, noise and weights; the log keeps three decimals)."""
     root = tmp_path / "dataset"
     make_policy_dataset(root, n_episodes=2, n_frames=30)
-    launch = [
-        str(BIN / "accelerate"),
-        "launch",
-        "--multi_gpu",
-        "--num_processes=2",
-        "--num_machines=1",
-        "--mixed_precision=no",
-        "--dynamo_backend=no",
-        str(BIN / "lerobot-train"),
-    ]
-    eager = _losses(_run([*launch, *_train_args(root, tmp_path / "eager", batch_size=4)], tmp_path))
+    eager = _losses(_run([*LAUNCH_TWO, *_train_args(root, tmp_path / "eager", batch_size=4)], tmp_path))
     compiled_args = [
         *_train_args(root, tmp_path / "compiled", batch_size=4),
         "--policy.compile_training=true",
     ]
-    compiled = _losses(_run([*launch, *compiled_args], tmp_path))
+    compiled = _losses(_run([*LAUNCH_TWO, *compiled_args], tmp_path))
     print("loss per step, eager:   ", [eager[s] for s in sorted(eager)])
     print("loss per step, compiled:", [compiled[s] for s in sorted(compiled)])
     assert sorted(eager) == sorted(compiled) == list(range(1, STEPS + 1))
