@@ -6,8 +6,10 @@ template, or its predicted pixel alone), and the indicator disagreements split i
 visible, live not) and false sightings (live seen, truth occluded or out of the image). The misses are
 broken down by the rule that dropped the point (``live_flow.LOST_BY``, and which LK checks rejected
 it), by its history (lost this tick, never found again, just reappeared) and by its situation (gripper
-closed, object moving, image edge, near the gripper, carried); the last line is ``LiveFlow.step``'s
-time per tick. ``--per-step`` prints each tick's indicators, errors (mm), pixel errors, the tracker's
+closed, object moving, image edge, near the gripper, carried). Then what pi_r reads: the live flow
+against the flow the simulation would give it (the truth under the last-valid rule), split into
+carried points seen, carried points hidden and the rest; the last line is ``LiveFlow.step``'s time per
+tick. ``--per-step`` prints each tick's indicators, errors (mm), pixel errors, the tracker's
 internal estimate's error (mm), motion hypotheses (``live_flow.MOTIONS`` index), support counts, the
 estimated against the true motion (mm), and every miss.
 
@@ -27,6 +29,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from lerobot_egoavflow.flow3d import hold_last_valid
 from lerobot_egoavflow.geometry.se3 import transform_points
 from lerobot_egoavflow.perception.live_flow import (
     LK_CORRECTION,
@@ -141,6 +144,27 @@ def summarise(rows: list[dict]) -> dict[str, float]:
     }
 
 
+CARRIED_MM = 150.0  # a point within this of the closed gripper counts as carried (by the truth)
+
+
+def against_simulated_flow(rows: list[dict]) -> dict[str, list[float]]:
+    """What pi_r reads: one episode's live flow against the flow the simulation would give it (the truth
+    under the last-valid rule of the env's indicator, its first step counted as seen), in mm, split into
+    carried points the env sees, carried points it does not, and the rest."""
+    truth = np.stack([r["truth"] for r in rows])
+    visible = np.stack([r["visible"] for r in rows])
+    visible[0] = True
+    simulated = hold_last_valid(truth, visible)
+    out: dict[str, list[float]] = {"carried, seen": [], "carried, hidden": [], "the rest": []}
+    for t, r in enumerate(rows):
+        d = np.linalg.norm(r["flow"][:, :3] - simulated[t], axis=1) * 1e3
+        carried = r["gripper_closed"] & (r["gripper_mm"] < CARRIED_MM)
+        for i, di in enumerate(d):
+            key = ("carried, seen" if visible[t, i] else "carried, hidden") if carried[i] else "the rest"
+            out[key].append(float(di))
+    return out
+
+
 HISTORY = ("never_seen", "reappeared", "lost_now", "still_lost")
 
 
@@ -244,10 +268,13 @@ def main() -> None:
             f"90th percentile {np.percentile(base_ms, 90):.1f} ms"
         )
     all_rows, all_misses = [], []
+    pi_r_view: dict[str, list[float]] = {}
     for seed in args.seeds:
         rows = run_episode(args.task, seed, args.steps, tuple(args.size), config)
         s = summarise(rows)
         all_rows += rows
+        for key, d in against_simulated_flow(rows).items():
+            pi_r_view.setdefault(key, []).extend(d)
         episode_misses = misses(rows, tuple(args.size))
         all_misses += [{"seed": seed, **m} for m in episode_misses]
         print(seed, " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()))
@@ -274,6 +301,13 @@ def main() -> None:
     s = summarise(all_rows)
     print("all", " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()))
     print_breakdown(all_misses, sum(len(r["visible"]) for r in all_rows))
+    print("pi_r's input, the live flow against the simulation's (truth, last-valid rule), mm:")
+    for key, d in pi_r_view.items():
+        if d:
+            print(
+                f"  {key}: {len(d)} point-steps, median {np.median(d):.1f}, "
+                f"90th percentile {np.percentile(d, 90):.1f}"
+            )
     step_ms = _step_ms(all_rows)
     print(
         f"LiveFlow.step: median {np.median(step_ms):.1f} ms, "
