@@ -336,9 +336,13 @@ def test_a_policy_trained_on_simulated_demos_drives_the_rig(simulator, sim_train
     # The WidowX starts where the benchmark starts it: nearest a typical first hand pose of the demos.
     env = EgoAVFlowEnv(TASK, pixels=False, image_size=(HEIGHT, WIDTH))
     q_wx_ready = env.wx_start_from_pose(demonstration_start_pose(dataset, repo_id)[0])
+    # The IK may end on a joint limit (pi/2), which the command line below writes to 5 decimals, just
+    # outside it: the rig's guard would refuse that ready pose. A lab's ready pose sits inside the limits.
+    wx = get_robot_config("widowx_ai")
+    q_wx_ready = np.clip(q_wx_ready, wx.lower + 1e-4, wx.upper - 1e-4)
     q_z1_ready = _view_seeing_every_point(TASK, SEED, q_wx_ready)
     scene = RigTaskScene(TASK, SEED)
-    scene.pose_widowx(q_wx_ready, get_robot_config("widowx_ai").gripper_range[1])
+    scene.pose_widowx(q_wx_ready, wx.gripper_range[1])
     scene.scene.set_arm_qpos(scene.z1, q_z1_ready)
     scene.scene.forward()
     camera = RigTaskScene.camera(WIDTH, HEIGHT)
