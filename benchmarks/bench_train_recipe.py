@@ -2,8 +2,8 @@
 step count the compiled loss buys in the eager run's wall time.
 
 Each round runs ``lerobot-train`` twice on the same dataset and settings (eager, then compiled), for
-``--steps`` steps with LeRobot's own log every ``--log-freq`` steps; its ``updt_s`` (mean update time
-over the interval) is what is compared. Per round: the median update time of the intervals after the
+``--steps`` steps with the benchmark's own command line (``stages.egoavflow_train_command``; LeRobot
+logs every tenth of them); its ``updt_s`` (mean update time over the interval) is what is compared. Per round: the median update time of the intervals after the
 first and before the last (the first holds the compile, the last may hold the epoch's shorter batch,
 which compiles once more), the ratio eager / compiled, and the compile's cost (the extra time of the
 first and last intervals). The first round compiles from an empty inductor cache
@@ -34,35 +34,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from policy_dataset import make_policy_dataset
 
+from lerobot_egoavflow.experiments.benchmark.config import BenchmarkConfig
+from lerobot_egoavflow.experiments.benchmark.stages import egoavflow_train_command
+
 
 def run_train(
-    args: argparse.Namespace, dataset: Path, repo_id: str, out: Path, compiled: bool
+    args: argparse.Namespace, dataset: Path, task: str, out: Path, compiled: bool
 ) -> tuple[list, float]:
-    """One ``lerobot-train`` run; its logged update times per interval and its wall time."""
-    cmd = [
-        str(Path(sys.executable).parent / "lerobot-train"),
-        "--policy.type=egoavflow",
-        f"--policy.preset={args.preset}",
-        f"--policy.hidden_dim={args.hidden_dim}",
-        f"--policy.num_heads={args.num_heads}",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--policy.view_prediction_type=epsilon",
-        f"--policy.scheduler_warmup_steps={args.steps // 10}",
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={dataset}",
-        f"--output_dir={out}",
-        f"--steps={args.steps}",
-        f"--save_freq={args.steps}",
-        f"--batch_size={args.batch_size}",
-        "--num_workers=0",
-        "--env_eval_freq=0",
-        f"--log_freq={args.log_freq}",
-        "--seed=1000",
-        "--wandb.enable=false",
-    ]
-    if compiled:
-        cmd.append("--policy.compile_training=true")
+    """One ``lerobot-train`` run, the benchmark's own command line; its logged update times per
+    interval and its wall time."""
+    config = BenchmarkConfig(
+        tasks=(task,),
+        preset=args.preset,
+        hidden_dim=args.hidden_dim,
+        num_heads=args.num_heads,
+        batch_size=args.batch_size,
+        num_workers=0,
+        device="cpu",
+        train_steps=args.steps,
+        compile_training=compiled,
+    )
+    cmd = egoavflow_train_command(task, dataset, out, config, args.steps, args.steps)
     shutil.rmtree(out, ignore_errors=True)
     env = {
         **os.environ,
@@ -83,31 +75,31 @@ def run_train(
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", type=Path, help="a LeRobot dataset root (default: a synthetic one)")
-    p.add_argument("--repo-id", default="egoavflow/sim_spray", help="the dataset's repo id")
+    p.add_argument("--task", default="spray", help="the dataset's task (repo id egoavflow/sim_<task>)")
     p.add_argument("--work", type=Path, default=Path("outputs/bench_train_recipe"), help="scratch folder")
     p.add_argument("--rounds", type=int, default=2, help="eager / compiled pairs")
     p.add_argument("--steps", type=int, default=300, help="lerobot-train steps per run")
-    p.add_argument("--log-freq", type=int, default=50, help="steps per logged interval")
     p.add_argument("--preset", default="small")
     p.add_argument("--hidden-dim", type=int, default=128)
     p.add_argument("--num-heads", type=int, default=8)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--recipe-steps", type=int, default=4150, help="the eager recipe's steps")
     args = p.parse_args()
-    if args.steps // args.log_freq < 4:
-        p.error("--steps must hold at least 4 logged intervals")
+    if args.steps < 40:
+        p.error("--steps must be at least 40 (lerobot-train logs every tenth of them)")
+    args.log_freq = min(200, args.steps // 10)  # as the benchmark's training stage logs
     args.work = args.work.resolve()
     shutil.rmtree(args.work / "inductor_cache", ignore_errors=True)
-    dataset, repo_id = args.dataset, args.repo_id
+    dataset = args.dataset
     if dataset is None:
-        dataset, repo_id = args.work / "dataset", "egoavflow/bench-recipe"
+        dataset = args.work / "dataset"
         if not dataset.exists():
-            make_policy_dataset(dataset, n_episodes=20, n_frames=60, repo_id=repo_id)
+            make_policy_dataset(dataset, n_episodes=20, n_frames=60, repo_id=f"egoavflow/sim_{args.task}")
 
     rows, ratios, eager_step, compile_cost = [], [], [], {}
     for r in range(1, args.rounds + 1):
-        eager, eager_wall = run_train(args, dataset, repo_id, args.work / "eager", compiled=False)
-        comp, comp_wall = run_train(args, dataset, repo_id, args.work / "compiled", compiled=True)
+        eager, eager_wall = run_train(args, dataset, args.task, args.work / "eager", compiled=False)
+        comp, comp_wall = run_train(args, dataset, args.task, args.work / "compiled", compiled=True)
         e, c = statistics.median(eager[1:-1]), statistics.median(comp[1:-1])
         extra = args.log_freq * (comp[0] - c) + args.log_freq * max(0.0, comp[-1] - c)
         compile_cost["cold" if r == 1 else "warm"] = extra
