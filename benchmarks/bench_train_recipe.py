@@ -3,7 +3,8 @@ step count the compiled loss buys in the eager run's wall time.
 
 Each round runs ``lerobot-train`` twice on the same dataset and settings (eager, then compiled), for
 ``--steps`` steps with the benchmark's own command line (``stages.egoavflow_train_command``; LeRobot
-logs every tenth of them); its ``updt_s`` (mean update time over the interval) is what is compared. Per round: the median update time of the intervals after the
+logs every tenth of them); its ``updt_s`` (mean update time over the interval) is what is compared.
+Per round: the median update time of the intervals after the
 first and before the last (the first holds the compile, the last may hold the epoch's shorter batch,
 which compiles once more), the ratio eager / compiled, and the compile's cost (the extra time of the
 first and last intervals). The first round compiles from an empty inductor cache
