@@ -1,7 +1,8 @@
 """Multi-process training through LeRobot's own path: ``accelerate launch --multi_gpu --num_processes 2
 lerobot-train --policy.type=egoavflow --policy.device=cpu`` against one process at twice the batch, a
-two-process checkpoint resumed by one process, and the compiled loss (``compile_training``) under DDP
-against the eager two-process run.
+two-process checkpoint resumed by one process, the compiled loss (``compile_training``) under DDP
+against the eager two-process run, and the policy sharded by torch's FSDP2 (``fully_shard``), eager and
+compiled, against data parallelism by hand.
 
 accelerate's ``--cpu`` flag selects its single-process launcher (several CPU processes need MPI); the
 ``--multi_gpu`` launcher starts the processes with torchrun and ``lerobot-train`` builds its Accelerator
@@ -125,3 +126,29 @@ def test_the_compiled_loss_under_ddp_follows_the_eager_ddp_curve(tmp_path):
     assert all(abs(eager[s] - compiled[s]) <= 2e-3 for s in eager), (eager, compiled)
     config = tmp_path / "compiled" / "checkpoints" / f"{STEPS:06d}" / "pretrained_model" / "config.json"
     assert json.loads(config.read_text())["compile_training"] is True
+
+
+def test_fsdp_sharded_training_equals_data_parallel_training_eager_and_compiled(tmp_path):
+    """Two gloo ranks (``torchrun``, ``tests/fsdp_worker.py``): the policy with every ``StackedBlock`` and
+    the ``StackedDiffusionTransformer`` sharded (the policy's and the EMA's) trains 3 AdamW steps with its
+    EMA; its losses equal those of an unsharded copy whose gradients are averaged over the ranks by hand,
+    and its gathered full state dict is that copy's (the 261 entries of a checkpoint, same keys and
+    values: eager exactly, compiled within 1e-5). accelerate applies FSDP only to GPU runs, so this is the
+    sharding its FSDP2 path applies, run on the CPU directly."""
+    log = _run(
+        [str(BIN / "torchrun"), "--nproc_per_node=2", str(Path(__file__).parent / "fsdp_worker.py")], tmp_path
+    )
+    ranks = [json.loads(line.split("FSDP ", 1)[1]) for line in log.splitlines() if line.startswith("FSDP ")]
+    assert sorted(r["rank"] for r in ranks) == [0, 1], log[-3000:]
+    for r in ranks:
+        assert r["world"] == 2 and r["n_keys"] == 261
+        assert r["compiled_graphs"] >= 1
+        reference = np.array(r["losses"]["reference"])
+        assert np.all(np.isfinite(reference)) and len(reference) == 3
+        assert r["losses"]["eager"] == r["losses"]["reference"]
+        assert np.allclose(r["losses"]["compiled"], reference, atol=1e-5, rtol=0)
+        for name, tolerance in (("eager", 0.0), ("compiled", 1e-5)):
+            assert r[name]["all_dtensor"] and r[name]["same_keys"], (name, r[name])
+            assert r[name]["max_abs_diff"] <= tolerance, (name, r[name])
+    # Each rank draws its own diffusion noise: different losses, one averaged gradient.
+    assert ranks[0]["losses"]["reference"][0] != ranks[1]["losses"]["reference"][0]
