@@ -188,6 +188,7 @@ def test_live_perception_on_the_rigs_frames_follows_the_objects_truth(simulator,
             camera=[camera.fx, camera.fy, camera.cx, camera.cy, WIDTH, HEIGHT],
             query_points=_query_pixels(scene, camera, K),
             integrate_every=0,
+            holding_from_jaws=False,  # trossen_arm_sim's jaws close fully: the scene's weld holds the bottle
         )
         step.reset()
         caps = {name: guard.max_step for name, guard in rig.safe.guard.arms.items()}
@@ -355,6 +356,7 @@ def test_a_policy_trained_on_simulated_demos_drives_the_rig(simulator, sim_train
         camera=[camera.fx, camera.fy, camera.cx, camera.cy, WIDTH, HEIGHT],
         query_points=_query_pixels(scene, camera),
         slow_tick_s=10.0,
+        holding_from_jaws=False,  # trossen_arm_sim's jaws close fully: the scene's weld holds the bottle
     )
     cameras = json.dumps({"d435": {"type": "egoavflow_mujoco", "width": WIDTH, "height": HEIGHT}})
     cmd = [

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from lerobot_egoavflow.geometry.camera import D435_COLOR
 from lerobot_egoavflow.geometry.se3 import transform_points
-from lerobot_egoavflow.perception.live_flow import MOTIONS, LiveFlow, LiveFlowConfig
+from lerobot_egoavflow.perception.live_flow import LOST_BY, MOTIONS, LiveFlow, LiveFlowConfig
 from lerobot_egoavflow.perception.query_points import (
     QueryPointError,
     load_query_pixels,
@@ -117,6 +117,33 @@ def test_live_flow_follows_a_known_camera_motion():
     out = flow.step(img1, depth, T1)
     assert out[:, 3].all()
     np.testing.assert_allclose(out[:, :3], points0, atol=2e-3)
+
+
+@pytest.mark.parametrize("max_jump_m", [LiveFlowConfig().max_jump_m, None])
+def test_a_point_not_carried_is_not_seen_far_from_where_it_was_last_seen(max_jump_m):
+    """A textured plane slides 1 cm, then 5 cm in one tick, with no gripper holding it. The slow motion is
+    followed (a pushed object); the jump is not taken (it is what supports dragged along by the gripper
+    passing in front look like): the point is lost by the "jump" rule and keeps its last position. Without
+    the bound (``max_jump_m=None``) the same images move it."""
+    tex = _texture(480, 640)
+    img0 = cv2.resize(tex, (CAMERA.width, CAMERA.height))
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    cam = np.eye(4)
+    flow = LiveFlow.from_pixels(
+        CAMERA, np.array([[160.0, 120.0]]), img0, depth, cam, LiveFlowConfig(max_jump_m=max_jump_m)
+    )
+    p0 = flow.points[0].copy()
+    px_per_m = CAMERA.fx / 0.6
+    out = flow.step(_shift(img0, 0.01 * px_per_m, 0.0), depth, cam)
+    assert out[0, 3] == 1.0
+    np.testing.assert_allclose(out[0, :3], p0 + np.array([0.01, 0, 0]), atol=2e-3)
+    out = flow.step(_shift(img0, 0.06 * px_per_m, 0.0), depth, cam)
+    if max_jump_m is None:
+        assert out[0, 3] == 1.0
+        np.testing.assert_allclose(out[0, :3], p0 + np.array([0.06, 0, 0]), atol=2e-3)
+    else:
+        assert out[0, 3] == 0.0 and LOST_BY[flow.lost_by[0]] == "jump"
+        np.testing.assert_allclose(out[0, :3], p0 + np.array([0.01, 0, 0]), atol=2e-3)
 
 
 def test_feature_matching_transfers_query_points_through_a_homography():
@@ -388,3 +415,97 @@ def test_a_lost_carried_point_is_found_again_where_the_objects_rigid_pose_puts_i
             assert out[3, 3] == 1.0 and error < 2e-3
         else:  # lost, or found where it is not
             assert out[3, 3] == 0.0 or error > 5e-3
+
+
+@pytest.mark.slow  # builds and steps the MuJoCo task env with live perception (~25 s)
+def test_a_missed_grasp_does_not_carry_the_points_away():
+    """The scripted oracle's gripper plan raised 6 cm: the gripper closes above the spray, holding
+    nothing (its jaws close fully), and lifts. The tracker is told the gripper holds nothing, so no point
+    is taken for carried and the object's flow stays where the object is (it would follow the empty
+    gripper up if a closed gripper counted as holding)."""
+    from lerobot_egoavflow.sim.egoavflow_env import EgoAVFlowEnv
+    from lerobot_egoavflow.sim.oracle import ScriptedOracle
+    from lerobot_egoavflow.sim.scene import T_MARKER_WORLD
+
+    env = EgoAVFlowEnv("spray", pixels=False, perception="live", arm="widowx_ai")
+    oracle = ScriptedOracle(env, "oracle")
+    obs, _ = env.reset(seed=1005, options=oracle.reset_options())
+    oracle.reset()
+    oracle._steps = [(p + np.array([0.0, 0.0, 0.06]), yaw, closed) for p, yaw, closed in oracle._steps]
+    k = env.task_spec.n_object_points
+    closed_steps = 0
+    for _ in range(40):
+        obs, _, terminated, truncated, info = env.step(oracle.act())
+        assert not info["grasped"]
+        assert not env._live.carried.any()
+        closed_steps += int(env._gripper_closed > 0.5)
+        if terminated or truncated:
+            break
+    assert closed_steps >= 10  # the empty gripper was closed (and moved) for a good part of the episode
+    truth = transform_points(T_MARKER_WORLD, env.task_spec.points_world(env.object_pose_world()))
+    error_m = np.linalg.norm(obs["flow"][:k, :3] - truth[:k], axis=1)
+    assert np.all(error_m < 0.02), error_m
+
+
+def test_a_second_grasp_moves_points_from_its_own_first_tick():
+    """The gripper closes beside a textured plane (twice: the point is carried), opens, moves 30 cm away
+    and closes again (holding something else) while the point is hidden, then moves on 3 cm per tick with
+    the plane still. The new grasp is judged from its own pose: the point is not near it, so it is not
+    carried and is seen where it is (a grasp counted from where the last one ended takes the point for
+    carried and loses it)."""
+    tex = _texture(480, 640)
+    img0 = cv2.resize(tex, (CAMERA.width, CAMERA.height))
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    cam = np.eye(4)
+    flow = LiveFlow.from_pixels(CAMERA, np.array([[160.0, 120.0]]), img0, depth, cam)
+    p0 = flow.points[0].copy()
+
+    def gripper(dx_m: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = p0 + np.array([dx_m, 0.05, 0.0])
+        return T
+
+    flow.step(img0, depth, cam, gripper(0.0))
+    flow.step(img0, depth, cam, gripper(0.0))
+    assert flow.carried.tolist() == [True]
+    for _ in range(3):  # open, moving away
+        flow.step(img0, depth, cam, None)
+    hidden = depth.copy()
+    hidden[100:141, 140:181] = 0.45  # a nearer surface over the point
+    out = flow.step(img0, hidden, cam, gripper(0.30))
+    assert out[0, 3] == 0.0
+    for dx_m in (0.33, 0.36):
+        out = flow.step(img0, depth, cam, gripper(dx_m))
+        assert not flow.carried.any()
+        assert out[0, 3] == 1.0
+        np.testing.assert_allclose(out[0, :3], p0, atol=2e-3)
+
+
+def test_an_object_lifted_on_the_tick_after_the_grasp_is_followed():
+    """The gripper closes beside a textured plane and lifts it 3 cm on the very next tick, the point hidden
+    there, then 3 cm more with the point in view: it was taken for carried on the hidden tick and moved
+    with the gripper, so it is found at +6 cm (an estimate left behind on the hidden tick is looked for
+    3 cm short, and the point is measured off the plane's true position)."""
+    tex = _texture(480, 640)
+    img0 = cv2.resize(tex, (CAMERA.width, CAMERA.height))
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    cam = np.eye(4)
+    flow = LiveFlow.from_pixels(CAMERA, np.array([[160.0, 120.0]]), img0, depth, cam)
+    p0 = flow.points[0].copy()
+
+    def gripper(dx_m: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = p0 + np.array([dx_m, 0.05, 0.0])
+        return T
+
+    def image(dx_m: float) -> np.ndarray:
+        return _shift(img0, CAMERA.fx * dx_m / 0.6, 0.0)
+
+    flow.step(img0, depth, cam, gripper(0.0))  # the grasp
+    hidden = depth.copy()
+    hidden[90:151, 150:231] = 0.45  # a nearer surface over the point and its neighbourhood
+    out = flow.step(image(0.03), hidden, cam, gripper(0.03))
+    assert out[0, 3] == 0.0 and flow.carried.tolist() == [True]
+    out = flow.step(image(0.06), depth, cam, gripper(0.06))
+    assert out[0, 3] == 1.0
+    np.testing.assert_allclose(out[0, :3], p0 + np.array([0.06, 0, 0]), atol=2e-3)

@@ -109,6 +109,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--slow-tick-s", type=float, help="warn when a tick takes longer, s (default 0.25)")
     p.add_argument("--rerun", help="write a rerun recording (.rrd) of each run here ('' : none)")
     p.add_argument(
+        "--holding-from-jaws",
+        choices=("true", "false"),
+        help="a closed gripper holds an object only while its jaws stop short of closed (default true); "
+        "false for a simulated gripper with no object to stop on",
+    )
+    p.add_argument(
         "--replan-lead",
         help="compute the next plan in the background from the tick that leaves this many steps queued "
         "(e.g. 4); 'none': replan in line (the policy's replan_lead_steps)",
@@ -138,6 +144,8 @@ def main(argv: list[str] | None = None) -> None:
         settings["camera_key"] = args.camera_key
     if args.integrate_every is not None:
         settings["integrate_every"] = args.integrate_every
+    if args.holding_from_jaws is not None:
+        settings["holding_from_jaws"] = args.holding_from_jaws == "true"
     if args.slow_tick_s is not None:
         settings["slow_tick_s"] = args.slow_tick_s
     if args.rerun is not None:

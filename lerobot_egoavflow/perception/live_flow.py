@@ -59,8 +59,9 @@ MOTIONS = ("supports", "static", "gripper")
 GRIPPER = MOTIONS.index("gripper")
 # Why a point was not seen in the last tick (``LiveFlow.lost_by``; "seen" when it was): no hypothesis
 # projects into the image; LK rejected every attempt and its predicted pixel did not match its template;
-# no depth at the pixel found; the depth there is another surface's; the pixel found is at the border.
-LOST_BY = ("seen", "out_of_view", "lk_lost", "no_depth", "depth_jump", "edge")
+# no depth at the pixel found; the depth there is another surface's; the pixel found is at the border;
+# the point found is farther than ``max_jump_m`` from where it was last seen (not carried).
+LOST_BY = ("seen", "out_of_view", "lk_lost", "no_depth", "depth_jump", "edge", "jump")
 # Which rules rejected a point's LK attempts in the last tick (``LiveFlow.lk_rejects``, bits).
 LK_STATUS, LK_FB, LK_CORRECTION, LOW_NCC = 1, 2, 4, 8
 
@@ -100,6 +101,12 @@ class LiveFlowConfig:
     # their layout at the start, puts it (where the fit's RMS residual is at most ``max_rigid_rms_m``).
     rigid_reacquire: bool = True
     max_rigid_rms_m: float = 0.01
+    # A point not carried is seen only within this 3D distance of where it was last seen (None: no bound).
+    # In the marker frame only a carried (or pushed) object moves; a reading farther off is LK, or supports
+    # dragged along by the gripper passing in front, on another surface within the depth rule's 10 cm.
+    # Above the 3.1 cm a 3 cm nearer reading puts a point off-centre (the public code's rule keeps that
+    # seen, tests/test_perception.py).
+    max_jump_m: float | None = 0.035
 
 
 def warp_to_view(
@@ -199,7 +206,7 @@ class LiveFlow:
         self.support_owner = np.empty(0, dtype=np.int64)  # the query point each one supports
         self._previous_gray: np.ndarray | None = None
         self._motion = np.zeros_like(self.points)  # each point's last 3D motion (constant velocity)
-        self._T_marker_gripper: np.ndarray | None = None  # the gripper pose of the last tick
+        self._T_marker_gripper: np.ndarray | None = None  # the holding gripper's pose on the last tick
 
     @classmethod
     def from_pixels(
@@ -393,6 +400,10 @@ class LiveFlow:
         lost_by[seen] = LOST_BY.index("seen")
         p_cam = self.camera.unproject(np.where(seen[:, None], found, 0.0), np.where(seen, z, 0.0))
         observed = transform_points(T_marker_cam, p_cam)
+        if cfg.max_jump_m is not None:
+            far = seen & ~self.carried & (np.linalg.norm(observed - self.points, axis=1) > cfg.max_jump_m)
+            seen &= ~far
+            lost_by[far] = LOST_BY.index("jump")
         if T_delta is not None:
             self._reacquire_carried(gray, depth, T_marker_cam, hypotheses[GRIPPER], seen, observed, found, z)
             lost_by[seen] = LOST_BY.index("seen")
@@ -418,7 +429,13 @@ class LiveFlow:
             moved = np.linalg.norm(hypotheses[GRIPPER] - previous_estimate, axis=1) > cfg.carried_min_motion_m
             decided = seen & near & moved
             was = np.where(self._gripper_was_closed, self.carried, near)
+            newly = near & ~self.carried & ~seen
             self.carried = near & np.where(decided, e_gripper < e_static, was)
+            # A point taken for carried on this tick, unseen, moved with the gripper on this tick too (a
+            # lift that starts on the tick after the grasp): its estimate follows the gripper from here.
+            newly &= self.carried
+            self._estimate[newly], chosen[newly] = hypotheses[GRIPPER][newly], GRIPPER
+            self._motion = self._estimate - previous_estimate
         self._gripper_was_closed = T_delta is not None
         for i in np.flatnonzero(seen):
             self.template_gray[i] = gray
@@ -429,8 +446,9 @@ class LiveFlow:
         self.seen = seen
         self.tracked = tracked & seen
         self.hypothesis = chosen
-        if T_marker_gripper is not None:
-            self._T_marker_gripper = np.asarray(T_marker_gripper, dtype=np.float64)
+        # Forgotten while the gripper holds nothing: the motion of a new grasp counts from its first tick,
+        # not from where an earlier grasp ended.
+        self._T_marker_gripper = None if T_marker_gripper is None else np.asarray(T_marker_gripper, float)
         self._seed_supports(gray, depth, T_marker_cam)
         self._previous_gray = gray
         return np.concatenate([self.points, seen[:, None].astype(np.float64)], axis=1)

@@ -23,6 +23,17 @@ from .live_flow import LiveFlow, LiveFlowConfig
 
 # The rig's WidowX AI's gripper-equivalent frame (robots/config.py), the one the simulation uses too.
 GRIPPER_FRAME_OFFSET_M = get_robot_config("widowx_ai").gripper_frame_offset_m
+# A closed gripper holds something when its jaws stopped at least this far (per jaw, metres) short of
+# their closed position: an object is between them. The task objects are 5.6-6.8 cm wide (2.8-3.4 cm
+# per jaw); the WidowX AI's jaws close to 0.
+HOLDING_MARGIN_M = 0.005
+
+
+def gripper_holds(gripper_closed: float, jaw_m: float, closed_jaw_m: float) -> bool:
+    """Whether a gripper commanded closed (``gripper_closed`` > 0.5) holds an object: its measured jaw
+    position ``jaw_m`` stopped ``HOLDING_MARGIN_M`` short of ``closed_jaw_m``. A grasp that missed closes
+    the jaws fully, and the tracker must then not move the object's points with the gripper."""
+    return gripper_closed > 0.5 and jaw_m > closed_jaw_m + HOLDING_MARGIN_M
 
 
 @dataclass(frozen=True)
@@ -91,14 +102,18 @@ class LivePerception:
         q_z1: np.ndarray,
         q_widowx: np.ndarray,
         gripper_closed: float,
+        holding: bool | None = None,
     ) -> dict[str, np.ndarray]:
-        """One tick: ``{observation.flow (N, 4), observation.state (10,), observation.camera_pose (9,)}``."""
+        """One tick: ``{observation.flow (N, 4), observation.state (10,), observation.camera_pose (9,)}``.
+
+        ``holding``: whether the closed gripper holds an object (:func:`gripper_holds` of its measured
+        jaws); None takes a closed gripper as holding."""
         if self.flow is None:
             raise RuntimeError("LivePerception.step before start(): no query points to track")
         T_marker_cam = self.T_marker_cam(q_z1)
-        # While the gripper is closed its pose (FK) lets the tracker follow a carried object.
+        # While the gripper holds an object its pose (FK) lets the tracker follow the carried object.
         T_marker_tool = None
-        if gripper_closed > 0.5:
+        if gripper_closed > 0.5 and holding is not False:
             T_marker_tool = (
                 self.T_marker_widowx_base @ self.widowx.forward(np.asarray(q_widowx, dtype=np.float64))[0]
             )

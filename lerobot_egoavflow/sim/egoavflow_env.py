@@ -61,6 +61,7 @@ from lerobot_egoavflow.geometry.pose_vector import (
 )
 from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
 from lerobot_egoavflow.perception.live_flow import LiveFlow
+from lerobot_egoavflow.perception.live_perception import gripper_holds
 from lerobot_egoavflow.robots.config import DEFAULT_MANIPULATION_ARM, Z1_D435, RobotConfig, get_robot_config
 from lerobot_egoavflow.robots.kinematics import IKConfig, RobotKinematics
 from lerobot_egoavflow.sim.camera_render import (
@@ -497,8 +498,11 @@ class EgoAVFlowEnv(gym.Env):
         if self.use_pixels or self.use_depth or self._live is not None:
             rgb, depth, _ = self._ego.render(sc.data, T_world_cam, self.z1.camera_housing_body)
         if self._live is not None:
-            # The closed WidowX's tool pose (its FK on a rig) lets the tracker follow a carried object.
-            T_marker_gripper = T_MARKER_WORLD @ T_world_tool if self._gripper_closed > 0.5 else None
+            # The WidowX's tool pose (its FK on a rig) lets the tracker follow a carried object while the
+            # closed gripper holds one (its jaws, as a rig's gripper reports them, stopped short).
+            jaw_m = float(np.mean(sc.data.qpos[self.wx.finger_qpos_adr]))
+            holding = gripper_holds(self._gripper_closed, jaw_m, self.wx_config.gripper_range[0])
+            T_marker_gripper = T_MARKER_WORLD @ T_world_tool if holding else None
             flow = self._live.step(rgb, depth, T_MARKER_WORLD @ T_world_cam, T_marker_gripper)
         obs = {
             "agent_pos": _box(

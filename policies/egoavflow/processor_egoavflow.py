@@ -394,6 +394,11 @@ class EgoAVFlowLivePerceptionStep(ProcessorStep):
     # Gripper carriage positions (m) that mean open and closed (the rig's widowx gripper_open_m / _closed_m).
     gripper_open_m: float = 0.04
     gripper_closed_m: float = 0.0
+    # The closed gripper holds an object (the tracker moves the points near it with it) only while its
+    # jaws read at least 5 mm short of gripper_closed_m (live_perception.gripper_holds): a grasp that
+    # missed closes them fully. False: a closed gripper always counts as holding, for a simulator whose
+    # gripper has no object to stop on (trossen_arm_sim).
+    holding_from_jaws: bool = True
     # Hand the depth, both arms masked out, to the policy's scene TSDF every k-th tick (and at the
     # first); 0: never.
     integrate_every: int = 4
@@ -484,7 +489,12 @@ class EgoAVFlowLivePerceptionStep(ProcessorStep):
             perception.start(self._query_pixels(rgb), rgb, depth_m, q_z1)
         if session.gripper_closed is None:  # the episode's first tick: the gripper as it is
             session.gripper_closed = float(gripper_m < 0.5 * (self.gripper_open_m + self.gripper_closed_m))
-        out = perception.step(rgb, depth_m, q_z1, q_wx, session.gripper_closed)
+        from lerobot_egoavflow.perception.live_perception import gripper_holds
+
+        holding = None
+        if self.holding_from_jaws:
+            holding = gripper_holds(session.gripper_closed, gripper_m, self.gripper_closed_m)
+        out = perception.step(rgb, depth_m, q_z1, q_wx, session.gripper_closed, holding)
         new_obs = {k: v for k, v in obs.items() if k not in (rgb_key, depth_key)}
         for key in (STATE, FLOW, CAMERA_POSE):
             new_obs[key] = torch.as_tensor(out[key])[None]
