@@ -447,23 +447,33 @@ def test_a_missed_grasp_does_not_carry_the_points_away():
     assert np.all(error_m < 0.02), error_m
 
 
+def _plane_with_a_point() -> tuple[np.ndarray, np.ndarray, LiveFlow, np.ndarray]:
+    """A textured plane 0.6 m ahead of a static camera at the marker frame's origin and one point tracked
+    at the image centre: the image, the depth, the tracker and the point's position."""
+    img0 = cv2.resize(_texture(480, 640), (CAMERA.width, CAMERA.height))
+    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    flow = LiveFlow.from_pixels(CAMERA, np.array([[160.0, 120.0]]), img0, depth, np.eye(4))
+    return img0, depth, flow, flow.points[0].copy()
+
+
+def _beside(p_3: np.ndarray, dx_m: float) -> np.ndarray:
+    """A gripper pose 5 cm beside ``p_3``, moved ``dx_m`` along x."""
+    T = np.eye(4)
+    T[:3, 3] = p_3 + np.array([dx_m, 0.05, 0.0])
+    return T
+
+
 def test_a_second_grasp_moves_points_from_its_own_first_tick():
     """The gripper closes beside a textured plane (twice: the point is carried), opens, moves 30 cm away
     and closes again (holding something else) while the point is hidden, then moves on 3 cm per tick with
     the plane still. The new grasp is judged from its own pose: the point is not near it, so it is not
     carried and is seen where it is (a grasp counted from where the last one ended takes the point for
     carried and loses it)."""
-    tex = _texture(480, 640)
-    img0 = cv2.resize(tex, (CAMERA.width, CAMERA.height))
-    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    img0, depth, flow, p0 = _plane_with_a_point()
     cam = np.eye(4)
-    flow = LiveFlow.from_pixels(CAMERA, np.array([[160.0, 120.0]]), img0, depth, cam)
-    p0 = flow.points[0].copy()
 
     def gripper(dx_m: float) -> np.ndarray:
-        T = np.eye(4)
-        T[:3, 3] = p0 + np.array([dx_m, 0.05, 0.0])
-        return T
+        return _beside(p0, dx_m)
 
     flow.step(img0, depth, cam, gripper(0.0))
     flow.step(img0, depth, cam, gripper(0.0))
@@ -486,17 +496,11 @@ def test_an_object_lifted_on_the_tick_after_the_grasp_is_followed():
     there, then 3 cm more with the point in view: it was taken for carried on the hidden tick and moved
     with the gripper, so it is found at +6 cm (an estimate left behind on the hidden tick is looked for
     3 cm short, and the point is measured off the plane's true position)."""
-    tex = _texture(480, 640)
-    img0 = cv2.resize(tex, (CAMERA.width, CAMERA.height))
-    depth = np.full((CAMERA.height, CAMERA.width), 0.6)
+    img0, depth, flow, p0 = _plane_with_a_point()
     cam = np.eye(4)
-    flow = LiveFlow.from_pixels(CAMERA, np.array([[160.0, 120.0]]), img0, depth, cam)
-    p0 = flow.points[0].copy()
 
     def gripper(dx_m: float) -> np.ndarray:
-        T = np.eye(4)
-        T[:3, 3] = p0 + np.array([dx_m, 0.05, 0.0])
-        return T
+        return _beside(p0, dx_m)
 
     def image(dx_m: float) -> np.ndarray:
         return _shift(img0, CAMERA.fx * dx_m / 0.6, 0.0)
