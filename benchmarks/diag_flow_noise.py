@@ -200,11 +200,12 @@ def main() -> None:
     folder_records = read_records(args.results / args.task / "eval" / f"{args.method}.jsonl")
     mine = records["none"]
     same = compare_methods(mine, folder_records)
+    by_seed = {r["seed"]: r for r in folder_records}
     match = sum(
-        a["task_achieved"] == b["task_achieved"] and abs(a["r_vis_mean"] - b["r_vis_mean"]) < 1e-9
+        a["task_achieved"] == by_seed[a["seed"]]["task_achieved"]
+        and abs(a["r_vis_mean"] - by_seed[a["seed"]]["r_vis_mean"]) < 1e-9
         for a in mine
-        for b in folder_records
-        if a["seed"] == b["seed"]
+        if a["seed"] in by_seed
     )
     print(f"\n{args.task}, {args.method}, {len(seeds)} seeds; torch threads {torch.get_num_threads()}")
     print(f"'none' reproduces the folder's records on {match} of {same['pairs']} seeds")
