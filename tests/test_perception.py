@@ -146,6 +146,32 @@ def test_a_point_not_carried_is_not_seen_far_from_where_it_was_last_seen(max_jum
         np.testing.assert_allclose(out[0, :3], p0 + np.array([0.01, 0, 0]), atol=2e-3)
 
 
+@pytest.mark.parametrize("masked", [True, False])
+def test_an_arm_passing_in_front_of_a_point_does_not_drag_it_where_its_pixels_are_masked(masked):
+    """An arm 3 cm in front of a textured plane passes over the tracked point, its surface showing the
+    plane's texture 1.5 cm aside (the worst case: an occluder that looks like the point's surroundings).
+    Masked (the arm's pixels, as :func:`arms_mask` finds them), the point is not seen there and keeps its
+    position, and is seen at it again once the arm has passed. Unmasked, the public code's 10 cm rule takes
+    the arm for the point's surface and the point is seen on it, 3.4 cm off."""
+    img0, depth, flow, p0 = _plane_with_a_point()
+    cam = np.eye(4)
+    shift_px = CAMERA.fx * 0.015 / 0.6
+    arm = np.zeros(depth.shape, dtype=bool)
+    arm[80:161, 110:211] = True
+    img1 = np.where(arm, _shift(img0, shift_px, 0.0), img0)
+    depth1 = np.where(arm, 0.57, depth)
+    out = flow.step(img1, depth1, cam, None, arm if masked else None)
+    error_m = np.linalg.norm(out[0, :3] - p0)
+    if masked:
+        assert out[0, 3] == 0.0 and LOST_BY[flow.lost_by[0]] == "no_depth"
+        assert error_m < 1e-9
+        out = flow.step(img0, depth, cam)
+        assert out[0, 3] == 1.0
+        np.testing.assert_allclose(out[0, :3], p0, atol=2e-3)
+    else:
+        assert out[0, 3] == 1.0 and error_m > 0.03
+
+
 def test_feature_matching_transfers_query_points_through_a_homography():
     ref = np.repeat(_texture(seed=3)[..., None], 3, axis=-1)
     H = np.array([[0.95, 0.08, 12.0], [-0.06, 1.02, -8.0], [1e-4, -5e-5, 1.0]])
@@ -214,22 +240,13 @@ def _live_flow_against_truth(seeds: tuple[int, ...] = HELD_OUT_SEEDS, steps: int
 
 
 @pytest.mark.slow
-def test_live_flow_meets_the_error_target_against_the_simulation_truth():
-    """Issue 20's accuracy target on seeds the tracker was not tuned on: median error under 1 cm while
-    both see a point (measured 4.9 mm), and indicators agreeing on at least 85 % of the point-steps
-    (measured 94.3 %, no hidden point reported seen; the 95 % target is the strict xfail below)."""
+def test_live_flow_meets_the_accuracy_targets_against_the_simulation_truth():
+    """Issue 20's accuracy targets on seeds the tracker was not tuned on: median error under 1 cm while
+    both see a point (measured 4.1 mm), and indicators agreeing on at least 95 % of the point-steps
+    (measured 96.0 %; 94.3 % before the tracker masked the arms)."""
     median, agreement = _live_flow_against_truth()
     print(f"live flow: median {median * 1000:.1f} mm, agreement {agreement:.1%}")
     assert median < 0.01
-    assert agreement >= 0.85
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 20's 95 % indicator agreement is not met yet (94.3 % held out)")
-def test_live_flow_meets_the_agreement_target_against_the_simulation_truth():
-    """Strict: once the tracker's indicators agree on 95 % of the point-steps, this test fails until the
-    mark is removed."""
-    _, agreement = _live_flow_against_truth()
     assert agreement >= 0.95
 
 

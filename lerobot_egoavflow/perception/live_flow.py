@@ -235,6 +235,7 @@ class LiveFlow:
         depth_m: np.ndarray,
         T_marker_cam: np.ndarray,
         T_marker_gripper: np.ndarray | None = None,
+        robot_mask_hw: np.ndarray | None = None,
     ) -> np.ndarray:
         """One tick: the flow ``(N, 4)`` in the marker frame (position, indicator) for this image.
 
@@ -242,10 +243,17 @@ class LiveFlow:
         None. It adds the hypothesis that a point near it moves rigidly with it (a carried object), which
         the support corners cannot predict on the tick the object starts to move, and with which a
         carried point is found again after an occlusion.
+
+        ``robot_mask_hw``: the pixels that show the robots (their posed meshes,
+        :func:`~lerobot_egoavflow.perception.live_scene.robot_mask`). They read no depth here, so that
+        neither a query point nor a support corner is seen on an arm passing in front of it (the public
+        code's depth rule takes a surface up to 10 cm nearer for the point's own).
         """
         cfg = self.config
         gray = to_gray(rgb)
         depth = np.asarray(depth_m, dtype=np.float64)
+        if robot_mask_hw is not None:
+            depth = np.where(robot_mask_hw, 0.0, depth)
         T_cam_marker = invert_transform(T_marker_cam)
         n = len(self.points)
         previous_estimate = self._estimate.copy()

@@ -202,10 +202,6 @@ class RigSession:
         self.key = key
         self.widowx = RobotKinematics(get_robot_config(step.widowx_model), ik_config=DEPLOY_IK)
         self.z1 = RobotKinematics(Z1_D435, ik_config=DEPLOY_IK)
-        # The arm mask's meshes: the visuals' conservative convex cover (never smaller than them, a
-        # sixteenth of the vendor STLs' triangles), a third of the Embree cost of the visuals.
-        self.widowx_mask = RobotKinematics(self.widowx.config, mesh="planning")
-        self.z1_mask = RobotKinematics(Z1_D435, mesh="planning")
         path = rig_calibration_path(step.robot_id, step.calibration_path)
         link = Z1_D435.camera_link
         if path.is_file():
@@ -264,12 +260,6 @@ class RigSession:
                 self._perception_cfg,
             )
         return self.perception
-
-    def arm_meshes(self, q_widowx: np.ndarray, q_z1: np.ndarray) -> list:
-        return [
-            self.widowx_mask.posed_mesh(q_widowx[None], self.T_marker_widowx_base)[0],
-            self.z1_mask.posed_mesh(q_z1[None], self.T_marker_z1_base)[0],
-        ]
 
     def record(self, path: str, **entities: Any) -> None:
         """Log this tick's entities to the rerun recording at ``path`` (opened on first use)."""
@@ -494,7 +484,7 @@ class EgoAVFlowLivePerceptionStep(ProcessorStep):
         holding = None
         if self.holding_from_jaws:
             holding = gripper_holds(session.gripper_closed, gripper_m, self.gripper_closed_m)
-        out = perception.step(rgb, depth_m, q_z1, q_wx, session.gripper_closed, holding)
+        out = perception.step(rgb, depth_m, q_z1, q_wx, session.gripper_closed, holding, gripper_m)
         new_obs = {k: v for k, v in obs.items() if k not in (rgb_key, depth_key)}
         for key in (STATE, FLOW, CAMERA_POSE):
             new_obs[key] = torch.as_tensor(out[key])[None]
@@ -502,17 +492,19 @@ class EgoAVFlowLivePerceptionStep(ProcessorStep):
         # Fused at the episode's first tick, then halfway between replans (spreading the two costs).
         k = self.integrate_every
         if k > 0 and (session.ticks == 0 or session.ticks % k == k // 2):
-            from lerobot_egoavflow.perception.live_scene import LiveSceneConfig, robot_mask
+            import cv2
 
-            cfg = LiveSceneConfig()
-            mask = robot_mask(
-                session.arm_meshes(q_wx, q_z1),
-                perception.camera,
-                T_marker_cam,
-                depth_m,
-                cfg.mask_margin_m,
-                cfg.mask_dilate_px,
-            )
+            from lerobot_egoavflow.perception.live_scene import LiveSceneConfig
+
+            # The tracker's mask of this tick (jaws posed as measured), dilated to the scene mesh's margin.
+            extra_px = LiveSceneConfig().mask_dilate_px - perception.config.mask_dilate_px
+            mask = perception.last_arms_mask
+            if mask is None:
+                mask = perception.arms_mask(depth_m, q_z1, q_wx, gripper_m, 0)
+                extra_px = LiveSceneConfig().mask_dilate_px
+            if extra_px > 0:
+                kernel = np.ones((2 * extra_px + 1, 2 * extra_px + 1), dtype=np.uint8)
+                mask = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
             new_obs[DEPTH] = torch.as_tensor(np.where(mask, 0.0, depth_m), dtype=torch.float32)[None, None]
         seen = out[FLOW][:, FLOW_INDICATOR] > 0.5
         session.tick = RigTick(
