@@ -63,7 +63,7 @@ def arms_mask(
 class LivePerceptionConfig:
     flow: LiveFlowConfig = field(default_factory=LiveFlowConfig)  # the query-point tracker's settings
     gripper_frame_offset_m: float = GRIPPER_FRAME_OFFSET_M  # gripper-equivalent point behind the tool point
-    # The tracker reads no depth where the arms are (their posed visual meshes, :func:`arms_mask`): the
+    # The tracker reads no depth where the arms are (their posed convex covers, :func:`arms_mask`): the
     # WidowX passing in front of a point otherwise passes the public code's 10 cm depth rule and drags
     # the point along, and a grasp then carries it from the wrong place.
     mask_arms: bool = True

@@ -76,10 +76,15 @@ def robot_mask(
     measured = np.asarray(depth_m, dtype=np.float64).reshape(-1)[hit_pixels]
     arm = ~(measured > 0) | (z_hit <= measured + margin_m)
     mask.reshape(-1)[hit_pixels[arm]] = True
-    if dilate_px > 0:
-        kernel = np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), dtype=np.uint8)
-        mask = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
-    return mask
+    return dilate_mask(mask, dilate_px)
+
+
+def dilate_mask(mask_hw: np.ndarray, dilate_px: int) -> np.ndarray:
+    """``mask_hw`` grown by ``dilate_px`` pixels in every direction (a square kernel)."""
+    if dilate_px <= 0:
+        return np.asarray(mask_hw, dtype=bool)
+    kernel = np.ones((2 * dilate_px + 1, 2 * dilate_px + 1), dtype=np.uint8)
+    return cv2.dilate(np.asarray(mask_hw, dtype=np.uint8), kernel).astype(bool)
 
 
 class LiveSceneMesh:

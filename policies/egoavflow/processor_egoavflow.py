@@ -492,19 +492,13 @@ class EgoAVFlowLivePerceptionStep(ProcessorStep):
         # Fused at the episode's first tick, then halfway between replans (spreading the two costs).
         k = self.integrate_every
         if k > 0 and (session.ticks == 0 or session.ticks % k == k // 2):
-            import cv2
+            from lerobot_egoavflow.perception.live_scene import LiveSceneConfig, dilate_mask
 
-            from lerobot_egoavflow.perception.live_scene import LiveSceneConfig
-
-            # The tracker's mask of this tick (jaws posed as measured), dilated to the scene mesh's margin.
-            extra_px = LiveSceneConfig().mask_dilate_px - perception.config.mask_dilate_px
-            mask = perception.last_arms_mask
+            # The tracker's mask of this tick (the jaws posed as measured), grown to the scene mesh's margin.
+            mask, grown_px = perception.last_arms_mask, perception.config.mask_dilate_px
             if mask is None:
-                mask = perception.arms_mask(depth_m, q_z1, q_wx, gripper_m, 0)
-                extra_px = LiveSceneConfig().mask_dilate_px
-            if extra_px > 0:
-                kernel = np.ones((2 * extra_px + 1, 2 * extra_px + 1), dtype=np.uint8)
-                mask = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
+                mask, grown_px = perception.arms_mask(depth_m, q_z1, q_wx, gripper_m, 0), 0
+            mask = dilate_mask(mask, LiveSceneConfig().mask_dilate_px - grown_px)
             new_obs[DEPTH] = torch.as_tensor(np.where(mask, 0.0, depth_m), dtype=torch.float32)[None, None]
         seen = out[FLOW][:, FLOW_INDICATOR] > 0.5
         session.tick = RigTick(
