@@ -4,7 +4,8 @@ Three copies of one policy train on the same batch for a few AdamW steps: an uns
 gradients are averaged over the ranks by hand (an all-reduce, what data parallelism computes), and two
 copies sharded with torch's ``fully_shard`` over every ``StackedBlock`` and the
 ``StackedDiffusionTransformer`` (the policy's and the EMA's), one eager and one with
-``compile_training``. Each rank prints one JSON line: the losses of the three, whether every parameter
+``compile_training``. Each rank writes ``fsdp_rank<r>.json`` in the working directory (the ranks share
+torchrun's stdout, where their lines can interleave): the losses of the three, whether every parameter
 of the sharded copies is a DTensor, how many graphs dynamo compiled, and how far their gathered full
 state dicts (keys and values) lie from the reference's.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import json
+from pathlib import Path
 
 import torch
 import torch.distributed as dist
@@ -81,7 +83,7 @@ def main() -> None:
                 if want[k].is_floating_point()
             ),
         }
-    print("FSDP " + json.dumps(out), flush=True)
+    Path(f"fsdp_rank{out['rank']}.json").write_text(json.dumps(out))
     dist.destroy_process_group()
 
 

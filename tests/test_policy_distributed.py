@@ -138,7 +138,7 @@ def test_fsdp_sharded_training_equals_data_parallel_training_eager_and_compiled(
     log = _run(
         [str(BIN / "torchrun"), "--nproc_per_node=2", str(Path(__file__).parent / "fsdp_worker.py")], tmp_path
     )
-    ranks = [json.loads(line.split("FSDP ", 1)[1]) for line in log.splitlines() if line.startswith("FSDP ")]
+    ranks = [json.loads(path.read_text()) for path in sorted(tmp_path.glob("fsdp_rank*.json"))]
     assert sorted(r["rank"] for r in ranks) == [0, 1], log[-3000:]
     for r in ranks:
         assert r["world"] == 2 and r["n_keys"] == 261
