@@ -7,7 +7,7 @@ pose, both arms' joints); the timed parts replay it.
 1. Live perception per tick, at 320 x 240 and 640 x 480:
 
    * ``flow``: the tracker's arm mask (both arms' convex covers posed by FK, raycast, every tick:
-     ``arms_mask``) and ``LiveFlow.step`` (support corners, template warp, LK, depth, visibility);
+     ``ArmsMask``) and ``LiveFlow.step`` (support corners, template warp, LK, depth, visibility);
    * ``arm mask``: both arms' posed meshes (FK) raycast with Embree into a depth mask, with the meshes
      the rig steps use (the visuals' convex cover, ``mesh="planning"``) and with the visuals themselves;
    * ``tsdf``: one TSDF integration of the masked depth (1 cm voxels, 1 x 1 x 0.6 m box);
@@ -54,7 +54,7 @@ import torch
 
 from lerobot_egoavflow.geometry.se3 import transform_points
 from lerobot_egoavflow.perception.live_flow import LiveFlow
-from lerobot_egoavflow.perception.live_perception import LivePerceptionConfig, arms_mask
+from lerobot_egoavflow.perception.live_perception import ArmsMask, LivePerceptionConfig
 from lerobot_egoavflow.perception.live_scene import LiveSceneConfig, robot_mask
 from lerobot_egoavflow.planning.scene_reconstruction import TSDFVolume
 from lerobot_egoavflow.robots.kinematics import IKConfig, RobotKinematics
@@ -98,19 +98,22 @@ class Perception:
         points = transform_points(T_MARKER_WORLD, env.task_spec.points_world(env._T_obj_start))
         self.flow = LiveFlow(env.camera, points)
         self.arms = [(arm, RobotKinematics(arm.config, mesh=mesh)) for arm in (env.wx, env.z1)]
-        self.tracker_arms = [(arm, RobotKinematics(arm.config, mesh="planning")) for arm in (env.wx, env.z1)]
+        self.tracker_mask = ArmsMask(env.wx.config, env.z1.config, env.wx.T_marker_base, env.z1.T_marker_base)
         self.cfg = LiveSceneConfig(integrate_every=integrate_every)
         self.volume = TSDFVolume(
             self.cfg.voxel_size_m, bounds_min=self.cfg.bounds_min, bounds_max=self.cfg.bounds_max
         )
 
     def flow_step(self, f: dict) -> None:
-        arms = [
-            (kin, f["q"][arm.prefix], arm.T_marker_base, f["jaw"] if arm is self.env.wx else None)
-            for arm, kin in self.tracker_arms
-        ]
-        mask = arms_mask(
-            arms, self.env.camera, f["T_marker_cam"], f["depth"], LivePerceptionConfig().mask_dilate_px
+        q = f["q"]
+        mask = self.tracker_mask(
+            self.env.camera,
+            f["T_marker_cam"],
+            f["depth"],
+            q[self.env.wx.prefix],
+            q[self.env.z1.prefix],
+            f["jaw"],
+            LivePerceptionConfig().mask_dilate_px,
         )
         self.flow.step(f["rgb"], f["depth"], f["T_marker_cam"], None, mask)
 

@@ -150,7 +150,7 @@ def test_a_point_not_carried_is_not_seen_far_from_where_it_was_last_seen(max_jum
 def test_an_arm_passing_in_front_of_a_point_does_not_drag_it_where_its_pixels_are_masked(masked):
     """An arm 3 cm in front of a textured plane passes over the tracked point, its surface showing the
     plane's texture 1.5 cm aside (the worst case: an occluder that looks like the point's surroundings).
-    Masked (the arm's pixels, as :func:`arms_mask` finds them), the point is not seen there and keeps its
+    Masked (the arm's pixels, as ``ArmsMask`` finds them), the point is not seen there and keeps its
     position, and is seen at it again once the arm has passed. Unmasked, the public code's 10 cm rule takes
     the arm for the point's surface and the point is seen on it, 3.4 cm off."""
     img0, depth, flow, p0 = _plane_with_a_point()
@@ -242,7 +242,7 @@ def _live_flow_against_truth(seeds: tuple[int, ...] = HELD_OUT_SEEDS, steps: int
 @pytest.mark.slow
 def test_live_flow_meets_the_accuracy_targets_against_the_simulation_truth():
     """Issue 20's accuracy targets on seeds the tracker was not tuned on: median error under 1 cm while
-    both see a point (measured 4.1 mm), and indicators agreeing on at least 95 % of the point-steps
+    both see a point (measured 5.2 mm), and indicators agreeing on at least 95 % of the point-steps
     (measured 96.0 %; 94.3 % before the tracker masked the arms)."""
     median, agreement = _live_flow_against_truth()
     print(f"live flow: median {median * 1000:.1f} mm, agreement {agreement:.1%}")

@@ -245,7 +245,7 @@ class LiveFlow:
         carried point is found again after an occlusion.
 
         ``robot_mask_hw``: the pixels that show the robots (their posed meshes,
-        :func:`~lerobot_egoavflow.perception.live_perception.arms_mask`). They read no depth here, so that
+        :class:`~lerobot_egoavflow.perception.live_perception.ArmsMask`). They read no depth here, so that
         neither a query point nor a support corner is seen on an arm passing in front of it (the public
         code's depth rule takes a surface up to 10 cm nearer for the point's own).
         """

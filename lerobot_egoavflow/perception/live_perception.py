@@ -16,7 +16,7 @@ import numpy as np
 from lerobot_egoavflow.features import CAMERA_POSE, FLOW, STATE
 from lerobot_egoavflow.geometry.camera import PinholeCamera
 from lerobot_egoavflow.geometry.pose_vector import camera_pose9_from_transform, gripper_pose10_from_transform
-from lerobot_egoavflow.robots.config import get_robot_config, tool_gripper_transform
+from lerobot_egoavflow.robots.config import RobotConfig, get_robot_config, tool_gripper_transform
 from lerobot_egoavflow.robots.kinematics import RobotKinematics
 
 from .live_flow import LiveFlow, LiveFlowConfig
@@ -36,34 +36,56 @@ def gripper_holds(gripper_closed: float, jaw_m: float, closed_jaw_m: float) -> b
     return gripper_closed > 0.5 and jaw_m > closed_jaw_m + HOLDING_MARGIN_M
 
 
-def arms_mask(
-    arms: list[tuple[RobotKinematics, np.ndarray, np.ndarray, float | None]],
-    camera: PinholeCamera,
-    T_marker_cam: np.ndarray,
-    depth_m: np.ndarray,
-    dilate_px: int = 0,
-) -> np.ndarray:
-    """``(H, W)`` bool: the pixels showing the arms, for the tracker (:meth:`LiveFlow.step`).
+class ArmsMask:
+    """The pixels showing the two arms, for the tracker (:meth:`LiveFlow.step`) and the scene mesh.
 
-    ``arms``: per arm its kinematics (its meshes: on the rig the visuals' convex cover, ``mesh="planning"``,
-    never smaller than the visuals, a third of their cost), joints, ``T_marker_base`` and jaw position (per
-    jaw, metres; None: open). Undilated by default: the cover is the margin, and on the rig's 160 x 120
-    frames one pixel more hid a third of the carried bottle's visible points (agreement 0.85 -> 0.46)."""
-    from .live_scene import LiveSceneConfig, robot_mask
+    Both arms' visual convex covers (``mesh="planning"``: never smaller than the visuals, a sixteenth of
+    the vendor STLs' triangles, a third of their Embree cost), posed by their joints and the WidowX's jaws
+    at their measured position, raycast from the camera (:func:`~.live_scene.robot_mask`). Undilated by
+    default: the cover is the margin, and on the rig's 160 x 120 frames one pixel more hid a third of the
+    carried bottle's visible points (agreement 0.85 -> 0.46)."""
 
-    meshes = [
-        kinematics.posed_mesh(np.asarray(q, dtype=np.float64)[None], T_marker_base, finger_b=jaw)[0]
-        for kinematics, q, T_marker_base, jaw in arms
-    ]
-    margin = LiveSceneConfig().mask_margin_m
-    return robot_mask(meshes, camera, T_marker_cam, depth_m, margin_m=margin, dilate_px=dilate_px)
+    def __init__(
+        self,
+        widowx: RobotConfig,
+        z1: RobotConfig,
+        T_marker_widowx_base: np.ndarray,
+        T_marker_z1_base: np.ndarray,
+    ):
+        self.widowx = RobotKinematics(widowx, mesh="planning")
+        self.z1 = RobotKinematics(z1, mesh="planning")
+        self.T_marker_widowx_base = np.asarray(T_marker_widowx_base, dtype=np.float64)
+        self.T_marker_z1_base = np.asarray(T_marker_z1_base, dtype=np.float64)
+
+    def __call__(
+        self,
+        camera: PinholeCamera,
+        T_marker_cam: np.ndarray,
+        depth_m: np.ndarray,
+        q_widowx: np.ndarray,
+        q_z1: np.ndarray,
+        jaw_m: float | None = None,
+        dilate_px: int = 0,
+    ) -> np.ndarray:
+        """``(H, W)`` bool. ``jaw_m``: the WidowX's jaw position (per jaw, metres; None: open)."""
+        from .live_scene import LiveSceneConfig, robot_mask
+
+        meshes = [
+            kinematics.posed_mesh(np.asarray(q, dtype=np.float64)[None], T_marker_base, finger_b=jaw)[0]
+            for kinematics, q, T_marker_base, jaw in (
+                (self.widowx, q_widowx, self.T_marker_widowx_base, jaw_m),
+                (self.z1, q_z1, self.T_marker_z1_base, None),
+            )
+        ]
+        margin = LiveSceneConfig().mask_margin_m
+        return robot_mask(meshes, camera, T_marker_cam, depth_m, margin_m=margin, dilate_px=dilate_px)
 
 
 @dataclass(frozen=True)
 class LivePerceptionConfig:
     flow: LiveFlowConfig = field(default_factory=LiveFlowConfig)  # the query-point tracker's settings
     gripper_frame_offset_m: float = GRIPPER_FRAME_OFFSET_M  # gripper-equivalent point behind the tool point
-    # The tracker reads no depth where the arms are (their posed convex covers, :func:`arms_mask`): the
+    # The tracker reads no depth where the arms are (their posed convex covers, :class:`ArmsMask`): the
     # WidowX passing in front of a point otherwise passes the public code's 10 cm depth rule and drags
     # the point along, and a grasp then carries it from the wrong place.
     mask_arms: bool = True
@@ -113,24 +135,8 @@ class LivePerception:
         self.T_link_cam = np.asarray(T_link_cam, dtype=np.float64)
         self.config = config or LivePerceptionConfig()
         self.flow: LiveFlow | None = None
-        # The arms' meshes for the tracker's mask and the scene mesh's: the visuals' convex cover (never
-        # smaller than them, a sixteenth of the vendor STLs' triangles, a third of their Embree cost).
-        self.mask_kinematics = tuple(RobotKinematics(k.config, mesh="planning") for k in (widowx, z1))
+        self.arms_mask = ArmsMask(widowx.config, z1.config, self.T_marker_widowx_base, self.T_marker_z1_base)
         self.last_arms_mask: np.ndarray | None = None  # the last tick's mask (``mask_arms``)
-
-    def arms_mask(
-        self,
-        depth_m: np.ndarray,
-        q_z1: np.ndarray,
-        q_widowx: np.ndarray,
-        jaw_m: float | None = None,
-        dilate_px: int | None = None,
-    ) -> np.ndarray:
-        """``(H, W)`` bool: the pixels showing the two arms at these joints (:func:`arms_mask`)."""
-        wx, z1 = self.mask_kinematics
-        arms = [(wx, q_widowx, self.T_marker_widowx_base, jaw_m), (z1, q_z1, self.T_marker_z1_base, None)]
-        dilate = self.config.mask_dilate_px if dilate_px is None else dilate_px
-        return arms_mask(arms, self.camera, self.T_marker_cam(q_z1), depth_m, dilate)
 
     def T_marker_cam(self, q_z1: np.ndarray) -> np.ndarray:
         return camera_pose_in_marker(self.z1, q_z1, self.T_marker_z1_base, self.T_link_cam)
@@ -165,7 +171,10 @@ class LivePerception:
             T_marker_tool = (
                 self.T_marker_widowx_base @ self.widowx.forward(np.asarray(q_widowx, dtype=np.float64))[0]
             )
-        mask = self.arms_mask(depth_m, q_z1, q_widowx, jaw_m) if self.config.mask_arms else None
+        mask = None
+        if self.config.mask_arms:
+            args = (self.camera, T_marker_cam, depth_m, q_widowx, q_z1, jaw_m, self.config.mask_dilate_px)
+            mask = self.arms_mask(*args)
         self.last_arms_mask = mask
         flow_n4 = self.flow.step(rgb, depth_m, T_marker_cam, T_marker_tool, mask)
         state = gripper_pose_in_marker(

@@ -61,7 +61,7 @@ from lerobot_egoavflow.geometry.pose_vector import (
 )
 from lerobot_egoavflow.geometry.se3 import invert_transform, transform_points
 from lerobot_egoavflow.perception.live_flow import LiveFlow
-from lerobot_egoavflow.perception.live_perception import LivePerceptionConfig, arms_mask, gripper_holds
+from lerobot_egoavflow.perception.live_perception import ArmsMask, LivePerceptionConfig, gripper_holds
 from lerobot_egoavflow.robots.config import DEFAULT_MANIPULATION_ARM, Z1_D435, RobotConfig, get_robot_config
 from lerobot_egoavflow.robots.kinematics import IKConfig, RobotKinematics
 from lerobot_egoavflow.sim.camera_render import (
@@ -240,7 +240,7 @@ class EgoAVFlowEnv(gym.Env):
             raise ValueError(f"EgoAVFlowEnv: perception must be 'truth' or 'live', got {perception!r}")
         self.perception = perception
         self._live: LiveFlow | None = None
-        self._mask_kinematics: list[RobotKinematics] | None = None  # the arms, for the tracker's mask
+        self._arms_mask: ArmsMask | None = None  # the tracker's arm mask, as the rig's perception finds it
         # Live perception tracks points in the colour image: the objects carry a printed texture there.
         ego_shading = ShadingConfig(object_texture=0.6) if perception == "live" else None
         self._ego = RayCastCamera(self.scene.model, self.camera, shading=ego_shading, **common)
@@ -481,20 +481,6 @@ class EgoAVFlowEnv(gym.Env):
         in_view = points_in_view(points_world, T_world_cam, self.camera, self._margin_px)
         return in_view, in_view & (self._blockers(points_world, T_world_cam, data) < 0)
 
-    def _arms_mask(self, depth_m: np.ndarray, T_marker_cam: np.ndarray, jaw_m: float) -> np.ndarray:
-        """The pixels showing the two arms as the rig's perception finds them (``arms_mask``: their convex
-        covers posed by the joints, the WidowX's jaws at ``jaw_m``)."""
-        if self._mask_kinematics is None:
-            self._mask_kinematics = [
-                RobotKinematics(arm.config, mesh="planning") for arm in (self.wx, self.z1)
-            ]
-        qpos = self.scene.data.qpos
-        arms = [
-            (kin, qpos[arm.qpos_adr], arm.T_marker_base, jaw)
-            for kin, arm, jaw in zip(self._mask_kinematics, (self.wx, self.z1), (jaw_m, None), strict=True)
-        ]
-        return arms_mask(arms, self.camera, T_marker_cam, depth_m, LivePerceptionConfig().mask_dilate_px)
-
     def _observation(self) -> dict:
         sc = self.scene
         T_world_cam = self.T_world_cam()
@@ -519,7 +505,20 @@ class EgoAVFlowEnv(gym.Env):
             holding = gripper_holds(self._gripper_closed, jaw_m, self.wx_config.gripper_range[0])
             T_marker_gripper = T_MARKER_WORLD @ T_world_tool if holding else None
             T_marker_cam = T_MARKER_WORLD @ T_world_cam
-            mask = self._arms_mask(depth, T_marker_cam, jaw_m)
+            if self._arms_mask is None:
+                self._arms_mask = ArmsMask(
+                    self.wx.config, self.z1.config, self.wx.T_marker_base, self.z1.T_marker_base
+                )
+            q = sc.data.qpos
+            mask = self._arms_mask(
+                self.camera,
+                T_marker_cam,
+                depth,
+                q[self.wx.qpos_adr],
+                q[self.z1.qpos_adr],
+                jaw_m,
+                LivePerceptionConfig().mask_dilate_px,
+            )
             flow = self._live.step(rgb, depth, T_marker_cam, T_marker_gripper, mask)
         obs = {
             "agent_pos": _box(

@@ -497,7 +497,8 @@ class EgoAVFlowLivePerceptionStep(ProcessorStep):
             # The tracker's mask of this tick (the jaws posed as measured), grown to the scene mesh's margin.
             mask, grown_px = perception.last_arms_mask, perception.config.mask_dilate_px
             if mask is None:
-                mask, grown_px = perception.arms_mask(depth_m, q_z1, q_wx, gripper_m, 0), 0
+                mask = perception.arms_mask(perception.camera, T_marker_cam, depth_m, q_wx, q_z1, gripper_m)
+                grown_px = 0
             mask = dilate_mask(mask, LiveSceneConfig().mask_dilate_px - grown_px)
             new_obs[DEPTH] = torch.as_tensor(np.where(mask, 0.0, depth_m), dtype=torch.float32)[None, None]
         seen = out[FLOW][:, FLOW_INDICATOR] > 0.5
